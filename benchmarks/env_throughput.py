@@ -1,0 +1,84 @@
+"""Pixel-env throughput: our fast renderer against TorchRL's ``DMControlWrapper(from_pixels=True)``.
+
+Both envs run the same DMC pendulum swing-up, one process, action repeat 1 (one rendered frame per
+step), the same seeded uniform-random policy, through ``env.rollout``. Each measurement runs in a
+fresh subprocess so that the two GL contexts never share a process. Prints frames/s and the ratio.
+
+    MUJOCO_GL=egl .venv/bin/python benchmarks/env_throughput.py [--frames 3000] [--sizes 32 64]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def _measure(kind: str, size: int, frames: int, queue) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    from mbac_dssm.envs import make_env
+    from mbac_dssm.envs.policies import UniformRandomPolicy
+
+    if kind == "ours":
+        env = make_env("pendulum-pixels", image_size=size, action_repeat=1, seed=0,
+                       max_steps=10 ** 9)
+    elif kind == "ours-state":
+        env = make_env("pendulum-state", action_repeat=1, seed=0, max_steps=10 ** 9)
+    else:
+        from dm_control import suite
+        from torchrl.envs import DMControlWrapper
+
+        dmc = suite.load("pendulum", "swingup", task_kwargs={"random": 0},
+                         environment_kwargs={"flat_observation": False})
+        env = DMControlWrapper(dmc, from_pixels=True, pixels_only=True,
+                               render_kwargs={"height": size, "width": size, "camera_id": 0})
+    policy = UniformRandomPolicy(env.action_spec, seed=0)
+    env.rollout(50, policy=policy, break_when_any_done=False)  # warm up GL and caches
+    start = time.perf_counter()
+    env.rollout(frames, policy=policy, break_when_any_done=False)
+    queue.put(frames / (time.perf_counter() - start))
+
+
+def measure(kind: str, size: int, frames: int) -> float:
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_measure, args=(kind, size, frames, queue))
+    proc.start()
+    value = queue.get(timeout=1800)
+    proc.join()
+    return value
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--frames", type=int, default=3000, help="frames timed for our env")
+    parser.add_argument("--baseline-frames", type=int, default=300,
+                        help="frames timed for the (slow) TorchRL DMControl pixel env")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[32, 64])
+    parser.add_argument("--json", help="also write the figures to this JSON file")
+    args = parser.parse_args()
+
+    rows = []
+    state = measure("ours-state", 0, args.frames)
+    print(f"pendulum-state (no rendering): {state:8.0f} steps/s")
+    for size in args.sizes:
+        ours = measure("ours", size, args.frames)
+        base = measure("torchrl-dmcontrol", size, args.baseline_frames)
+        rows.append({"size": size, "ours_fps": ours, "torchrl_dmcontrol_fps": base,
+                     "ratio": ours / base})
+        print(f"{size}x{size}: ours {ours:8.0f} frames/s | TorchRL DMControlWrapper(from_pixels) "
+              f"{base:6.0f} frames/s | ratio {ours / base:5.1f}x")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"state_steps_per_s": state, "pixels": rows, "cpu_count": os.cpu_count()},
+                      f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

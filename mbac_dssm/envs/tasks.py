@@ -1,0 +1,203 @@
+"""The four partially observed DMC tasks: what each observes, how it resets, which variants exist.
+
+A task is a DeepMind Control Suite domain (its MuJoCo model, dynamics and reward) plus our
+choices of what the model may see (thesis §4.1): angles without velocities, or pixels. The
+:class:`Simulator` below is the one place that steps the physics; the TorchRL env
+(:mod:`mbac_dssm.envs.torchrl_env`) and the Gymnasium env (:mod:`mbac_dssm.envs.gym_env`) are thin
+faces over it, so both give the same rollouts for the same seed.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping
+
+import numpy as np
+
+from mbac_dssm.envs.render import FastRenderer
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """What defines one of our named tasks."""
+
+    name: str
+    domain: str
+    """DMC domain (``pendulum`` or ``cartpole``)"""
+    pixels: bool
+    """whether the model observes RGB frames (``"pixels"``) instead of ``"observation"``"""
+    observation_names: tuple[str, ...]
+    """the entries of ``"observation"`` (state tasks)"""
+    physics_names: tuple[str, ...]
+    """the entries of ``"physics_state"`` (all positions, then all velocities)"""
+    reset_modes: tuple[str, ...]
+    """allowed ``reset_mode`` values; the first is DMC's standard one (used for RL)"""
+    data_reset_mode: str
+    """the reset used to collect sequence-model data (thesis §4.1.2)"""
+    default_action_repeat: int
+    variant_defaults: Mapping[str, Any]
+
+
+_PENDULUM_VARIANTS = {"reset_mode": "swingup", "mass_scale": 1.0, "background": "default",
+                      "init_velocity": 6.0}
+_CARTPOLE_VARIANTS = {"reset_mode": "swingup", "mass_scale": 1.0}
+
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        TaskSpec("pendulum-state", "pendulum", False, ("cos_theta", "sin_theta"),
+                 ("theta", "theta_dot"), ("swingup", "random"), "random", 4,
+                 _PENDULUM_VARIANTS),
+        TaskSpec("pendulum-pixels", "pendulum", True, (), ("theta", "theta_dot"),
+                 ("swingup", "random"), "random", 4, _PENDULUM_VARIANTS),
+        TaskSpec("pendulum-pixels-heavy", "pendulum", True, (), ("theta", "theta_dot"),
+                 ("swingup", "random"), "random", 4,
+                 {**_PENDULUM_VARIANTS, "mass_scale": 2.0, "background": "green"}),
+        TaskSpec("cartpole-state", "cartpole", False, ("cart_pos", "sin_phi", "cos_phi"),
+                 ("cart_pos", "phi", "cart_vel", "phi_dot"), ("swingup", "upright"), "upright",
+                 4, _CARTPOLE_VARIANTS),
+    )
+}
+ENV_NAMES: tuple[str, ...] = tuple(TASKS)
+IMAGE_SIZES: tuple[int, ...] = (32, 64)
+BACKGROUNDS: tuple[str, ...] = ("default", "green")
+STANDARD_EPISODE_ENV_STEPS = 1000
+"""a DMC episode: 20 s of pendulum (dt 0.02), 10 s of cart-pole (dt 0.01)"""
+
+
+def get_task(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` called ``name``, or a ``ValueError`` listing the known names."""
+    try:
+        return TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown env {name!r}; choose one of {list(ENV_NAMES)}") from None
+
+
+def resolve_variant(spec: TaskSpec, variant: Mapping[str, Any]) -> dict[str, Any]:
+    """Merge user variant options over the task's defaults, rejecting unknown or bad values."""
+    unknown = sorted(set(variant) - set(spec.variant_defaults))
+    if unknown:
+        raise ValueError(f"unknown variant option(s) {unknown} for {spec.name!r}; "
+                         f"allowed: {sorted(spec.variant_defaults)}")
+    options = {**spec.variant_defaults, **variant}
+    if options["reset_mode"] not in spec.reset_modes:
+        raise ValueError(f"reset_mode={options['reset_mode']!r} is not allowed for {spec.name!r}; "
+                         f"choose one of {list(spec.reset_modes)}")
+    if not float(options["mass_scale"]) > 0:
+        raise ValueError(f"mass_scale must be > 0, got {options['mass_scale']!r}")
+    if "background" in options and options["background"] not in BACKGROUNDS:
+        raise ValueError(f"background={options['background']!r} is not allowed; "
+                         f"choose one of {list(BACKGROUNDS)}")
+    if "init_velocity" in options and not float(options["init_velocity"]) >= 0:
+        raise ValueError(f"init_velocity must be >= 0, got {options['init_velocity']!r}")
+    return options
+
+
+def _wrap_angle(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
+class Simulator:
+    """One DMC physics with our observations, resets, variants and (optionally) fast pixels.
+
+    Args:
+        spec: the task.
+        image_size: side of the square RGB frame (pixel tasks only).
+        action_repeat: physics control steps per agent decision; rewards are summed over them.
+        seed: seeds the reset distribution (``None``: fresh entropy).
+        options: resolved variant options (:func:`resolve_variant`).
+    """
+
+    def __init__(self, spec: TaskSpec, *, image_size: int, action_repeat: int,
+                 seed: int | None, options: Mapping[str, Any]):
+        from dm_control import suite  # imported late: MUJOCO_GL must be set first
+
+        self.spec = spec
+        self.options = dict(options)
+        self.action_repeat = int(action_repeat)
+        self._dmc = suite.load(spec.domain, "swingup", task_kwargs={"random": seed})
+        self.physics = self._dmc.physics
+        self.task = self._dmc.task
+        self._apply_variant()
+        self.renderer = None
+        if spec.pixels:
+            self.renderer = FastRenderer(self.physics.model.ptr, image_size,
+                                         lookat=(0.0, 0.0, 0.6), distance=1.5, elevation=-25.0)
+
+    # -- variants ----------------------------------------------------------------------------
+    def _apply_variant(self) -> None:
+        model = self.physics.model.ptr
+        scale = float(self.options["mass_scale"])
+        if scale != 1.0:
+            # Scale the moving bodies' mass and inertia: the pendulum's bob (or the cart-pole's
+            # pole) becomes heavier, so the same torque accelerates it less.
+            body = "pole" if self.spec.domain == "pendulum" else "pole_1"
+            bid = model.body(body).id
+            model.body_mass[bid] *= scale
+            model.body_inertia[bid] *= scale
+        if self.spec.pixels and self.spec.domain == "pendulum":
+            # Draw the pole 3.5 cm thick instead of 2 cm so that it stays at least ~1.5 pixels
+            # wide in a 32x32 frame (without multisampling a thinner one vanishes at some
+            # angles). Visual only: the pole geom has no mass and contacts are disabled.
+            model.geom_size[model.geom("pole").id, 0] = 0.035
+        if self.options.get("background", "default") == "green":
+            # Recolour the checkered floor, the frame's background: (r, g, b) -> (g, b, r) turns
+            # DMC's blue checker into an olive-green one. Textures reach the GPU when the
+            # renderer is built, which happens after this.
+            tid = model.texture("grid").id
+            start, n = model.tex_adr[tid], model.tex_width[tid] * model.tex_height[tid] * 3
+            tex = model.tex_data[start:start + n].reshape(-1, 3)
+            model.tex_data[start:start + n] = tex[:, [1, 2, 0]].reshape(-1)
+
+    # -- dynamics ----------------------------------------------------------------------------
+    def reset(self, mode: str | None = None) -> None:
+        """Start an episode: DMC's standard start, or the data-collection start of §4.1.2."""
+        mode = mode or self.options["reset_mode"]
+        physics, rng = self.physics, self.task.random
+        with physics.reset_context():
+            self.task.initialize_episode(physics)  # DMC's own start (and its RNG draws)
+            if mode == "random":  # pendulum: uniform angle and velocity
+                vmax = float(self.options["init_velocity"])
+                physics.named.data.qpos["hinge"] = rng.uniform(-np.pi, np.pi)
+                physics.named.data.qvel["hinge"] = rng.uniform(-vmax, vmax)
+            elif mode == "upright":  # cart-pole: DMC's balance start, pole near upright
+                physics.named.data.qpos["slider"] = rng.uniform(-0.1, 0.1)
+                physics.named.data.qpos["hinge_1"] = rng.uniform(-0.034, 0.034)
+                physics.named.data.qvel[:] = 0.01 * rng.randn(physics.model.nv)
+
+    def step(self, action: np.ndarray) -> float:
+        """Apply ``action`` for ``action_repeat`` control steps; return the summed reward."""
+        physics, task = self.physics, self.task
+        reward = 0.0
+        for _ in range(self.action_repeat):
+            task.before_step(action, physics)
+            physics.step()
+            task.after_step(physics)
+            reward += float(task.get_reward(physics))
+        return reward
+
+    def seed(self, seed: int | None) -> None:
+        self.task._random = np.random.RandomState(seed)
+
+    # -- what the agent and the evaluator see ------------------------------------------------
+    def observation(self) -> np.ndarray:
+        """The partial state (no velocities) of a state task."""
+        qpos = self.physics.data.qpos
+        if self.spec.domain == "pendulum":
+            return np.array([np.cos(qpos[0]), np.sin(qpos[0])], dtype=np.float32)
+        return np.array([qpos[0], np.sin(qpos[1]), np.cos(qpos[1])], dtype=np.float32)
+
+    def pixels(self) -> np.ndarray:
+        """The current frame, uint8 ``[3, H, W]``."""
+        return self.renderer.render(self.physics.data.ptr)
+
+    def physics_state(self) -> np.ndarray:
+        """All positions (angles wrapped to [-pi, pi)) then all velocities, for evaluation only."""
+        qpos, qvel = self.physics.data.qpos, self.physics.data.qvel
+        if self.spec.domain == "pendulum":
+            return np.array([_wrap_angle(qpos[0]), qvel[0]], dtype=np.float32)
+        return np.array([qpos[0], _wrap_angle(qpos[1]), qvel[0], qvel[1]], dtype=np.float32)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None

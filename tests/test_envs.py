@@ -1,0 +1,194 @@
+"""The four tasks: TorchRL specs, hidden velocities, seeds, variants, pixels, errors."""
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from torchrl.collectors import Collector
+from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs.utils import check_env_specs
+
+from mbac_dssm.envs import ENV_NAMES, GYM_IDS, get_task, make_env
+from mbac_dssm.envs.policies import UniformRandomPolicy
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_env_passes_torchrl_spec_check_with_float32_obs_action_reward(name):
+    env = make_env(name, seed=0)
+    check_env_specs(env, seed=0)
+    td = env.rollout(5, policy=UniformRandomPolicy(env.action_spec, seed=0))
+    key = "pixels" if get_task(name).pixels else "observation"
+    assert td[key].dtype == (torch.uint8 if key == "pixels" else torch.float32)
+    assert td["action"].dtype == td["next", "reward"].dtype == torch.float32
+    assert set(td.keys()) >= {key, "physics_state", "action"}
+    assert ("observation" in td.keys()) != ("pixels" in td.keys())
+    env.close()
+
+
+def test_pixels_are_uint8_chw_at_both_sizes():
+    for size in (32, 64):
+        env = make_env("pendulum-pixels", image_size=size, seed=0)
+        td = env.reset()
+        assert td["pixels"].shape == (3, size, size) and td["pixels"].dtype == torch.uint8
+        assert set(td.keys()) == {"pixels", "physics_state", "done", "terminated", "truncated"}
+        env.close()
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_observation_holds_no_velocity(name):
+    """Two states that differ only in their velocities look exactly the same."""
+    env = make_env(name, seed=0)
+    env.reset()
+    sim = env.sim
+    looks = []
+    for qvel in (0.0, 3.0):
+        sim.physics.data.qpos[:] = 0.7
+        sim.physics.data.qvel[:] = qvel
+        sim.physics.forward()
+        looks.append(env._observe())
+    key = "pixels" if sim.spec.pixels else "observation"
+    assert torch.equal(looks[0][key], looks[1][key])
+    assert not torch.equal(looks[0]["physics_state"], looks[1]["physics_state"])
+    env.close()
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_physics_state_holds_positions_and_velocities(name):
+    env = make_env(name, seed=0, max_steps=3)
+    td = env.rollout(3, policy=UniformRandomPolicy(env.action_spec, seed=0))
+    n = len(get_task(name).physics_names)
+    assert td["physics_state"].shape == (3, n) and td["next", "physics_state"].shape == (3, n)
+    qpos, qvel = env.sim.physics.data.qpos, env.sim.physics.data.qvel
+    np.testing.assert_allclose(td["next", "physics_state"][-1, n // 2:].numpy(), qvel, rtol=1e-5)
+    assert td["next", "truncated"][-1].item() and not td["next", "terminated"].any()
+    env.close()
+
+
+@pytest.mark.parametrize("name", ["pendulum-state", "pendulum-pixels", "cartpole-state"])
+def test_same_seed_gives_same_rollout_and_other_seed_another(name):
+    def rollout(seed):
+        env = make_env(name, seed=seed, reset_mode=get_task(name).data_reset_mode)
+        td = env.rollout(20, policy=UniformRandomPolicy(env.action_spec, seed=seed))
+        env.close()
+        return td
+
+    a, b, c = rollout(3), rollout(3), rollout(4)
+    assert torch.equal(a["physics_state"], b["physics_state"])
+    assert (a == b).all()
+    assert not torch.equal(a["physics_state"], c["physics_state"])
+
+
+def _angle_change_due_to_torque(name, steps=8):
+    env = make_env(name, seed=0)
+    changes = []
+    for torque in (0.0, 1.0):
+        env.reset()
+        env.sim.physics.data.qpos[:] = 0.5
+        env.sim.physics.data.qvel[:] = 0.0
+        for _ in range(steps):
+            env.sim.step(np.array([torque]))
+        changes.append(env.sim.physics.data.qpos[0] - 0.5)
+    env.close()
+    return changes[1] - changes[0]
+
+
+def test_heavy_pendulum_responds_differently_to_the_same_torque():
+    light = _angle_change_due_to_torque("pendulum-pixels")
+    heavy = _angle_change_due_to_torque("pendulum-pixels-heavy")
+    assert light > 0.02
+    # twice the mass and inertia: the same torque moves it about half as much
+    assert 0.35 < heavy / light < 0.65
+
+
+def test_heavy_pendulum_has_a_different_background():
+    frames = {n: make_env(n, seed=0).reset()["pixels"].float() for n in
+              ("pendulum-pixels", "pendulum-pixels-heavy")}
+    floor = {n: f[:, -6:, :].mean(dim=(1, 2)) for n, f in frames.items()}  # bottom rows: floor
+    assert (floor["pendulum-pixels"] - floor["pendulum-pixels-heavy"]).abs().max() > 20
+    assert floor["pendulum-pixels"][2] > floor["pendulum-pixels"][1]  # blue checker
+    assert floor["pendulum-pixels-heavy"][1] > floor["pendulum-pixels-heavy"][2]  # green
+
+
+def test_pixels_change_with_the_angle_and_only_with_it():
+    env = make_env("pendulum-pixels", seed=0)
+    env.reset()
+
+    def frame(theta):
+        env.sim.physics.data.qpos[0] = theta
+        env.sim.physics.forward()
+        return env.sim.pixels().astype(np.int32)
+
+    a, b, c = frame(0.0), frame(1.0), frame(0.0)
+    assert np.array_equal(a, c)
+    assert (np.abs(a - b).sum(axis=0) > 60).sum() >= 15  # the pole moved across many pixels
+    env.close()
+
+
+def test_cartpole_reset_modes_start_upright_or_hanging():
+    up = make_env("cartpole-state", seed=0, reset_mode="upright").reset()["observation"]
+    down = make_env("cartpole-state", seed=0).reset()["observation"]
+    assert up[2] > 0.99 and down[2] < -0.99  # cos(phi)
+
+
+def test_pendulum_random_reset_draws_angle_and_velocity():
+    env = make_env("pendulum-state", seed=0, reset_mode="random", init_velocity=5.0)
+    states = torch.stack([env.reset()["physics_state"] for _ in range(200)])
+    assert states[:, 0].min() < -2.5 and states[:, 0].max() > 2.5
+    assert states[:, 1].abs().max() <= 5.0 and states[:, 1].std() > 2.0
+    standard = make_env("pendulum-state", seed=0).reset()["physics_state"]
+    assert standard[1] == 0.0  # DMC's swing-up starts at rest
+
+
+def test_bad_names_sizes_and_variants_raise_value_errors_listing_choices():
+    with pytest.raises(ValueError, match="pendulum-pixels-heavy"):
+        make_env("pendulum")
+    with pytest.raises(ValueError, match=r"\[32, 64\]"):
+        make_env("pendulum-pixels", image_size=48)
+    with pytest.raises(ValueError, match="allowed:.*mass_scale"):
+        make_env("pendulum-state", colour="red")
+    with pytest.raises(ValueError, match="upright"):
+        make_env("cartpole-state", reset_mode="random")
+    with pytest.raises(ValueError, match="green"):
+        make_env("pendulum-pixels", background="purple")
+
+
+def test_broken_gl_backend_names_the_backend_and_the_fix():
+    env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
+    env["MUJOCO_GL"] = "osmesa"  # no OSMesa library on these machines
+    proc = subprocess.run([sys.executable, "-c", "import mbac_dssm.envs"], env=env,
+                          capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert "MUJOCO_GL='osmesa'" in proc.stderr and "MUJOCO_GL=egl" in proc.stderr
+
+
+def test_envs_work_in_serial_and_parallel_envs_and_a_collector():
+    serial = SerialEnv(2, lambda: make_env("pendulum-pixels", seed=0))
+    td = serial.rollout(4)
+    assert td["pixels"].shape == (2, 4, 3, 32, 32)
+    serial.close()
+    parallel = ParallelEnv(2, lambda: make_env("pendulum-state"), mp_start_method="fork")
+    parallel.set_seed(0)
+    td = parallel.rollout(4)
+    assert td["observation"].shape == (2, 4, 2)
+    parallel.close()
+    env = make_env("pendulum-pixels", seed=0, max_steps=10)
+    collector = Collector(env, UniformRandomPolicy(env.action_spec, seed=0),
+                                  frames_per_batch=15, total_frames=30)
+    batches = list(collector)
+    collector.shutdown()
+    assert len(batches) == 2 and batches[0]["pixels"].shape == (15, 3, 32, 32)
+    assert batches[0]["next", "done"].sum() == 1  # episode of 10 inside a batch of 15
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_gymnasium_registration_passes_the_env_checker(name):
+    env = gym.make(GYM_IDS[name], disable_env_checker=True)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    obs2, reward, terminated, truncated, info2 = env.step(env.action_space.sample())
+    assert "physics_state" in info2 and not terminated
+    env.close()
