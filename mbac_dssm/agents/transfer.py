@@ -1,0 +1,82 @@
+"""Moving ψ between tasks: compatibility checks, loading, the Fisher of a trained world model."""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import torch
+
+from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.objectives.curriculum import diagonal_fisher
+
+TRANSFER_FIELDS = ("d_y", "d_z", "action_dim", "k_init", "z_hidden", "transition_hidden",
+                   "init_hidden")
+"""what base and target must share for ψ to fit"""
+
+
+class TransferMismatchError(ValueError):
+    """Base and target world models cannot share ψ."""
+
+
+def check_transferable(base: WorldModelConfig, target: WorldModelConfig) -> None:
+    """Raise :class:`TransferMismatchError` naming every field where ψ would not fit."""
+    diffs = [f"{f}: base {getattr(base, f)!r} vs target {getattr(target, f)!r}"
+             for f in TRANSFER_FIELDS if tuple(_as_tuple(getattr(base, f))) != tuple(
+                 _as_tuple(getattr(target, f)))]
+    if diffs:
+        raise TransferMismatchError(
+            "cannot transfer the shared parameters ψ (z-encoder, transition, initial network): "
+            + "; ".join(diffs) + ". Train the target with the base model's values (e.g. --d-y, "
+            "--d-z) or pre-train a base model with the target's.")
+
+
+def _as_tuple(v):
+    return v if isinstance(v, (tuple, list)) else (v,)
+
+
+def psi_state(world_model: MultiLevelDVBF) -> dict[str, torch.Tensor]:
+    """ψ's tensors, detached and cloned, keyed as in the world model's ``state_dict``."""
+    return {n: p.detach().clone() for n, p in world_model.psi_named_parameters()}
+
+
+def load_psi(world_model: MultiLevelDVBF, state_dict: Mapping[str, torch.Tensor]) -> list[str]:
+    """Copy ψ's entries of a (base) world-model ``state_dict`` into ``world_model``."""
+    own = dict(world_model.named_parameters())
+    names = [n for n in state_dict if n.split(".", 1)[0] in PSI_MODULES]
+    if not names:
+        raise TransferMismatchError("the base state_dict holds no ψ parameters")
+    with torch.no_grad():
+        for n in names:
+            if own[n].shape != state_dict[n].shape:
+                raise TransferMismatchError(f"{n}: base shape {tuple(state_dict[n].shape)} vs "
+                                            f"target {tuple(own[n].shape)}")
+            own[n].copy_(state_dict[n])
+    return names
+
+
+def negative_elbo(world_model: MultiLevelDVBF, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``rec + kl_z + kl_y`` (nats per step) of a batch: the loss the Fisher is taken of."""
+    terms = world_model.elbo_terms(x, u)
+    return terms.rec + terms.kl_z + terms.kl_y
+
+
+def world_model_fisher(world_model: MultiLevelDVBF, loader, obs_key: str, batches: int
+                       ) -> dict[str, torch.Tensor]:
+    """Diagonal empirical Fisher of ψ on ``batches`` batches of base-task windows (§3.2.1)."""
+    def data():
+        for _ in range(batches):
+            b = loader.sample()
+            yield b.get(obs_key), b.get("action")
+
+    was_training = world_model.training
+    world_model.eval()
+    try:
+        return diagonal_fisher(world_model, negative_elbo, data(),
+                               [n for n, _ in world_model.psi_named_parameters()])
+    finally:
+        world_model.train(was_training)
+
+
+def transfer_payload(world_model: MultiLevelDVBF, fisher: Mapping[str, torch.Tensor]
+                     ) -> dict[str, Any]:
+    """What a base checkpoint carries for the curriculum: ψ* and F."""
+    return {"psi_star": psi_state(world_model), "fisher": {k: v.cpu() for k, v in fisher.items()}}

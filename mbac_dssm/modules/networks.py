@@ -1,0 +1,115 @@
+"""The networks of the multi-level DVBF (SPEC table; thesis Tables B.1, B.2) and of the agent.
+
+Plain ``nn.Module``s over tensors; :mod:`mbac_dssm.modules.world_model` composes them and gives
+them TensorDict keys.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from mbac_dssm.modules.distributions import scale_from_raw
+
+
+def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation=nn.ReLU) -> nn.Sequential:
+    """``Linear → act`` for each hidden width, then a last ``Linear``."""
+    layers: list[nn.Module] = []
+    for width in hidden:
+        layers += [nn.Linear(in_dim, width), activation()]
+        in_dim = width
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class GaussianMLP(nn.Module):
+    """An MLP whose output is a diagonal Gaussian ``(loc, scale)``.
+
+    Args:
+        in_dim, out_dim: input width and Gaussian dimension.
+        hidden: hidden widths.
+        tanh_loc: squash the mean with Tanh (the y-encoder of Tables B.1/B.2).
+        min_scale: floor of the standard deviation.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: Sequence[int], *,
+                 tanh_loc: bool = False, min_scale: float = 1e-3):
+        super().__init__()
+        self.net = mlp(in_dim, 2 * out_dim, hidden)
+        self.tanh_loc = tanh_loc
+        self.min_scale = min_scale
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, raw = self.net(x).chunk(2, dim=-1)
+        if self.tanh_loc:
+            loc = torch.tanh(loc)
+        return loc, scale_from_raw(raw, self.min_scale)
+
+
+class Transition(nn.Module):
+    """``q_trans(z' | z, u)``: a Gaussian with a residual mean ``z + f(z, u)`` (Eq. 2.11)."""
+
+    def __init__(self, d_z: int, d_u: int, hidden: Sequence[int], min_scale: float = 1e-3):
+        super().__init__()
+        self.net = mlp(d_z + d_u, 2 * d_z, hidden)
+        self.min_scale = min_scale
+
+    def forward(self, z: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        delta, raw = self.net(torch.cat([z, u], dim=-1)).chunk(2, dim=-1)
+        return z + delta, scale_from_raw(raw, self.min_scale)
+
+
+def _conv_out(size: int, n_layers: int) -> int:
+    for _ in range(n_layers):
+        size = (size + 2 * 2 - 5) // 2 + 1
+    return size
+
+
+class ConvEncoder(nn.Module):
+    """``q(y | x)`` for frames: conv 5×5 stride 2 layers (32/64/128 in Table B.2), ReLU, then a
+    linear Gaussian head with a Tanh mean. Input float ``[..., 3, H, W]`` in [0, 1]."""
+
+    def __init__(self, image_size: int, d_y: int, channels: Sequence[int] = (32, 64, 128),
+                 min_scale: float = 1e-3):
+        super().__init__()
+        layers: list[nn.Module] = []
+        c_in = 3
+        for c in channels:
+            layers += [nn.Conv2d(c_in, c, 5, stride=2, padding=2), nn.ReLU()]
+            c_in = c
+        self.conv = nn.Sequential(*layers, nn.Flatten())
+        side = _conv_out(image_size, len(channels))
+        self.head = nn.Linear(c_in * side * side, 2 * d_y)
+        self.min_scale = min_scale
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        batch = x.shape[:-3]
+        h = self.conv(x.reshape(-1, *x.shape[-3:]))
+        loc, raw = self.head(h).reshape(*batch, -1).chunk(2, dim=-1)
+        return torch.tanh(loc), scale_from_raw(raw, self.min_scale)
+
+
+class ConvDecoder(nn.Module):
+    """``p(x | y)`` mean for frames: the encoder's mirror (linear, then transposed convs)."""
+
+    def __init__(self, image_size: int, d_y: int, channels: Sequence[int] = (32, 64, 128)):
+        super().__init__()
+        self.side = _conv_out(image_size, len(channels))
+        self.c0 = channels[-1]
+        self.head = nn.Linear(d_y, self.c0 * self.side * self.side)
+        layers: list[nn.Module] = []
+        rev = list(channels[::-1]) + [3]
+        for i, (c_in, c_out) in enumerate(zip(rev[:-1], rev[1:])):
+            layers.append(nn.ConvTranspose2d(c_in, c_out, 5, stride=2, padding=2,
+                                             output_padding=1))
+            if i < len(rev) - 2:
+                layers.append(nn.ReLU())
+        self.deconv = nn.Sequential(*layers)
+        self.image_size = image_size
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        batch = y.shape[:-1]
+        h = torch.relu(self.head(y)).reshape(-1, self.c0, self.side, self.side)
+        x = self.deconv(h)
+        return x.reshape(*batch, 3, self.image_size, self.image_size)

@@ -1,0 +1,315 @@
+"""The multi-level fusion Deep Variational Bayes Filter (thesis §3.2.2, Appendix A.1).
+
+Generative model::
+
+    z_1 ~ N(0, I),  z_{t+1} ~ q_trans(z_{t+1} | z_t, u_t),  y_t ~ p(y_t | z_t),  x_t ~ p(x_t | y_t)
+
+Inference::
+
+    y_t ~ q(y_t | x_t)                                   y-encoder
+    z_1 ~ q_init(z_1 | y_{1:k})                          initial network (k = 3)
+    z_t ~ q(z_t | .) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})     t >= 2 (fusion)
+
+Time indices follow TorchRL: ``action[t]`` is the action taken at observation ``x[t]``, so it
+drives the transition from ``z[t]`` to ``z[t+1]`` (the thesis' ``u_{t+1}``).
+
+The transferable parameters ψ are the z-encoder, the transition and the initial network
+(:data:`PSI_MODULES`); the y-encoder, x-decoder and y-decoder are new for every task.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Iterator, NamedTuple
+
+import torch
+from torch import nn
+
+from tensordict.nn import TensorDictModule
+
+from mbac_dssm.modules.distributions import (gaussian_nll, kl_diag_gaussians,
+                                             kl_to_standard_normal, product_of_gaussians, sample)
+from mbac_dssm.modules.networks import ConvDecoder, ConvEncoder, GaussianMLP, Transition, mlp
+
+PSI_MODULES: tuple[str, ...] = ("z_encoder", "transition", "initial_net")
+"""the shared, transferable parts ψ (grey block of Figure 3.1)"""
+
+
+@dataclasses.dataclass
+class WorldModelConfig:
+    """Sizes of the multi-level DVBF. Defaults are the thesis' (Tables B.1, B.2)."""
+
+    obs_shape: tuple[int, ...]
+    """``(d_x,)`` for vector observations, ``(3, H, W)`` for frames"""
+    action_dim: int = 1
+    """d_u"""
+    d_y: int = 8
+    """auxiliary observation y (the interface between task-specific and shared parts)"""
+    d_z: int = 4
+    """latent state z"""
+    k_init: int = 3
+    """observations the initial network reads"""
+    vector_hidden: tuple[int, ...] = (512, 512)
+    """y-encoder and x-decoder widths for vector observations"""
+    conv_channels: tuple[int, ...] = (32, 64, 128)
+    """y-encoder conv channels for frames (the x-decoder mirrors them)"""
+    z_hidden: tuple[int, ...] = (256, 256)
+    """z-encoder q_meas(z|y) widths"""
+    y_dec_hidden: tuple[int, ...] = (256, 256)
+    """y-decoder p(y|z) widths"""
+    transition_hidden: tuple[int, ...] = (128, 128)
+    """transition q_trans(z'|z,u) widths"""
+    init_hidden: tuple[int, ...] = (256, 256)
+    """initial network q_init(z_1|y_{1:k}) widths"""
+    obs_scale: float = 0.1
+    """σ_x of the Gaussian likelihood p(x|y) = N(x; decoder(y), σ_x² I)"""
+    min_scale: float = 1e-3
+    """floor of every predicted standard deviation"""
+
+    @property
+    def pixels(self) -> bool:
+        return len(self.obs_shape) == 3
+
+    def as_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "WorldModelConfig":
+        fields = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()
+                      if k in fields})
+
+
+class FilterOutput(NamedTuple):
+    """What filtering a ``[B, T]`` batch gives, every field ``[B, T, d]``."""
+
+    y_loc: torch.Tensor
+    y_scale: torch.Tensor
+    y: torch.Tensor
+    z_loc: torch.Tensor
+    z_scale: torch.Tensor
+    z: torch.Tensor
+    prior_loc: torch.Tensor
+    """``q_trans(z_t | z_{t-1}, u_{t-1})`` for t >= 2 and N(0, I) at t = 1"""
+    prior_scale: torch.Tensor
+
+
+class ELBOTerms(NamedTuple):
+    """Per-step averages (over batch and time) of the multi-level ELBO's terms, in nats."""
+
+    rec: torch.Tensor
+    """``-log p(x_t | ŷ_t)``, ``ŷ_t ~ p(y_t | z_t)``: reconstruction through the latent path"""
+    kl_z: torch.Tensor
+    """``KL(q(z_t | .) || q_trans(z_t | z_{t-1}, u_{t-1}))``, against N(0, I) at t = 1"""
+    kl_y: torch.Tensor
+    """``KL(q(y_t | x_t) || p(y_t | z_t))``"""
+
+
+class MultiLevelDVBF(nn.Module):
+    """The world model: filter, predict, imagine, report -- over plain tensors.
+
+    Args:
+        config: sizes (:class:`WorldModelConfig`).
+
+    Example:
+        >>> wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_y=8, d_z=4))
+        >>> x, u = torch.randn(5, 20, 2), torch.rand(5, 20, 1) * 2 - 1
+        >>> out = wm.filter(x, u)
+        >>> out.z.shape
+        torch.Size([5, 20, 4])
+        >>> wm.predict(x, u).shape  # filter 3 steps, then predict the other 17 open loop
+        torch.Size([5, 17, 2])
+    """
+
+    def __init__(self, config: WorldModelConfig):
+        super().__init__()
+        c = self.config = config
+        if c.k_init < 1:
+            raise ValueError(f"k_init must be >= 1, got {c.k_init}")
+        if c.pixels:
+            self.y_encoder = ConvEncoder(c.obs_shape[-1], c.d_y, c.conv_channels, c.min_scale)
+            self.x_decoder = ConvDecoder(c.obs_shape[-1], c.d_y, c.conv_channels)
+        else:
+            (d_x,) = c.obs_shape
+            self.y_encoder = GaussianMLP(d_x, c.d_y, c.vector_hidden, tanh_loc=True,
+                                         min_scale=c.min_scale)
+            self.x_decoder = mlp(c.d_y, d_x, c.vector_hidden)
+        self.z_encoder = GaussianMLP(c.d_y, c.d_z, c.z_hidden, min_scale=c.min_scale)
+        self.y_decoder = GaussianMLP(c.d_z, c.d_y, c.y_dec_hidden, min_scale=c.min_scale)
+        self.transition = Transition(c.d_z, c.action_dim, c.transition_hidden, c.min_scale)
+        self.initial_net = GaussianMLP(c.k_init * c.d_y, c.d_z, c.init_hidden,
+                                       min_scale=c.min_scale)
+
+    # -- parameter groups ---------------------------------------------------------------------
+    def psi_named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
+        """The transferable parameters ψ, named as in ``state_dict`` (``z_encoder.net.0.weight``…)."""
+        for name, p in self.named_parameters():
+            if name.split(".", 1)[0] in PSI_MODULES:
+                yield name, p
+
+    def task_named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
+        """The task-specific parameters (y-encoder, x-decoder, y-decoder)."""
+        for name, p in self.named_parameters():
+            if name.split(".", 1)[0] not in PSI_MODULES:
+                yield name, p
+
+    # -- observation handling -------------------------------------------------------------------
+    def preprocess(self, x: torch.Tensor) -> torch.Tensor:
+        """Observations in the model's dtype: uint8 frames are scaled to [0, 1]."""
+        dtype = self.z_encoder.net[0].weight.dtype
+        if x.dtype == torch.uint8:
+            return x.to(dtype).div_(255.0)
+        return x.to(dtype)
+
+    @property
+    def obs_event_dims(self) -> int:
+        return len(self.config.obs_shape)
+
+    # -- inference ----------------------------------------------------------------------------
+    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``q(y | x)`` for observations of any batch shape."""
+        return self.y_encoder(self.preprocess(x))
+
+    def initial_state(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``q_init(z_1 | y_{1:k})`` from the first k auxiliary observations ``y[:, :k]``."""
+        k = self.config.k_init
+        if y.shape[-2] < k:
+            raise ValueError(f"the initial network needs {k} observations, got {y.shape[-2]}")
+        return self.initial_net(y[..., :k, :].flatten(-2))
+
+    def filter(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
+               ) -> FilterOutput:
+        """Posterior over y and z for every step of a ``[B, T]`` batch (fusion DVBF filter).
+
+        Args:
+            x: observations ``[B, T, *obs_shape]`` (uint8 frames or floats).
+            action: ``[B, T, d_u]``, ``action[:, t]`` taken at ``x[:, t]``.
+            sample_latents: draw y and z by reparameterisation (training) or take the means
+                (evaluation, deterministic).
+        """
+        y_loc, y_scale = self.encode(x)
+        y = sample(y_loc, y_scale) if sample_latents else y_loc
+        meas_loc, meas_scale = self.z_encoder(y)  # q_meas for all steps at once
+        z_loc, z_scale = self.initial_state(y)
+        z = sample(z_loc, z_scale) if sample_latents else z_loc
+        zeros = torch.zeros_like(z_loc)
+        locs, scales, zs = [z_loc], [z_scale], [z]
+        prior_locs, prior_scales = [zeros], [torch.ones_like(z_scale)]
+        for t in range(1, x.shape[1]):
+            p_loc, p_scale = self.transition(z, action[:, t - 1])
+            z_loc, z_scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
+            z = sample(z_loc, z_scale) if sample_latents else z_loc
+            locs.append(z_loc), scales.append(z_scale), zs.append(z)
+            prior_locs.append(p_loc), prior_scales.append(p_scale)
+        stack = lambda seq: torch.stack(seq, dim=1)  # noqa: E731
+        return FilterOutput(y_loc, y_scale, y, stack(locs), stack(scales), stack(zs),
+                            stack(prior_locs), stack(prior_scales))
+
+    # -- generation ---------------------------------------------------------------------------
+    def decode(self, z: torch.Tensor, *, sample_y: bool = False) -> torch.Tensor:
+        """The mean of ``p(x | y)`` with ``y`` the mean of (or a draw from) ``p(y | z)``."""
+        y_loc, y_scale = self.y_decoder(z)
+        return self.x_decoder(sample(y_loc, y_scale) if sample_y else y_loc)
+
+    def transition_step(self, z: torch.Tensor, action: torch.Tensor, *, sample_next: bool = True
+                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One latent step ``z' ~ q_trans(z' | z, u)``: returns ``(z', loc, scale)``."""
+        loc, scale = self.transition(z, action)
+        return (sample(loc, scale) if sample_next else loc), loc, scale
+
+    def rollout(self, z: torch.Tensor, actions: torch.Tensor, *, sample_next: bool = False
+                ) -> torch.Tensor:
+        """Latents ``[B, H, d_z]`` after applying ``actions[:, 0..H-1]`` from ``z`` (open loop)."""
+        out = []
+        for t in range(actions.shape[1]):
+            z = self.transition_step(z, actions[:, t], sample_next=sample_next)[0]
+            out.append(z)
+        return torch.stack(out, dim=1)
+
+    def predict(self, x: torch.Tensor, action: torch.Tensor, context: int | None = None
+                ) -> torch.Tensor:
+        """Open-loop prediction (the MSE-30 protocol of §4.2.2).
+
+        Filters the first ``context`` observations (means, no sampling), then rolls the
+        transition's mean forward with the true actions and decodes the means.
+
+        Args:
+            x: ``[B, T', *obs_shape]``; only ``x[:, :context]`` is read.
+            action: ``[B, context + H, d_u]`` aligned with ``x`` (``action[:, t]`` taken at
+                ``x[:, t]``); the last one is not needed.
+            context: observations filtered before predicting (default ``k_init``).
+
+        Returns:
+            predicted means ``[B, H, *obs_shape]`` of ``x[:, context:context + H]``.
+        """
+        context = self.config.k_init if context is None else int(context)
+        horizon = action.shape[1] - context
+        if horizon < 1:
+            raise ValueError(f"need more than {context} actions to predict, got {action.shape[1]}")
+        out = self.filter(x[:, :context], action[:, :context], sample_latents=False)
+        z = self.rollout(out.z_loc[:, -1], action[:, context - 1:context - 1 + horizon])
+        return self.decode(z)
+
+    # -- the loss terms -----------------------------------------------------------------------
+    def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
+                   ) -> ELBOTerms:
+        """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step.
+
+        Reconstruction goes through the whole latent path ``x → y → z → ŷ → x̂`` with
+        ``ŷ ~ p(y | z)``, so that it trains ψ too (the initial phase of REWO relies on it). With
+        ``p(y | z)`` also serving as the auxiliary reverse model of ``q(y | x)``, ``-(rec + kl_z +
+        kl_y)`` is a lower bound of ``log p(x_{1:T} | u_{1:T}) / T`` (docs/method.md).
+        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate).
+        """
+        out = self.filter(x, action, sample_latents=sample_latents)
+        target = self.preprocess(x)
+        y_hat_loc, y_hat_scale = self.y_decoder(out.z)
+        y_hat = sample(y_hat_loc, y_hat_scale) if sample_latents else y_hat_loc
+        x_loc = self.x_decoder(y_hat)
+        rec = gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims)
+        kl_y = kl_diag_gaussians(out.y_loc, out.y_scale, y_hat_loc, y_hat_scale)
+        kl_z = torch.cat([kl_to_standard_normal(out.z_loc[:, :1], out.z_scale[:, :1]),
+                          kl_diag_gaussians(out.z_loc[:, 1:], out.z_scale[:, 1:],
+                                            out.prior_loc[:, 1:], out.prior_scale[:, 1:])], dim=1)
+        return ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean())
+
+
+    # -- TorchRL faces ------------------------------------------------------------------------
+    def filter_module(self, obs_key: str = "observation") -> TensorDictModule:
+        """The filter as a ``TensorDictModule`` over ``[B, T]`` TensorDicts.
+
+        in_keys: ``obs_key``, ``"action"``. out_keys: ``("posterior", "y_loc")``,
+        ``("posterior", "y_scale")``, ``("posterior", "y")``, ``("posterior", "z_loc")``,
+        ``("posterior", "z_scale")``, ``("posterior", "z")``, ``("prior", "z_loc")``,
+        ``("prior", "z_scale")`` (all ``[B, T, d]``).
+        """
+        return TensorDictModule(_Face(self, "filter"), in_keys=[obs_key, "action"],
+                                out_keys=FILTER_OUT_KEYS)
+
+    def transition_module(self) -> TensorDictModule:
+        """One latent step as a ``TensorDictModule``: in_keys ``"z"``, ``"action"``; out_keys
+        ``("next", "z")`` (a draw), ``("next", "z_loc")``, ``("next", "z_scale")``."""
+        return TensorDictModule(_Face(self, "transition_step"), in_keys=["z", "action"],
+                                out_keys=[("next", "z"), ("next", "z_loc"), ("next", "z_scale")])
+
+    def decoder_module(self, obs_key: str = "observation") -> TensorDictModule:
+        """``z`` → the mean observation, as a ``TensorDictModule``: in_keys ``"z"``; out_keys
+        ``("reconstruction", obs_key)`` (floats; frames in [0, 1])."""
+        return TensorDictModule(_Face(self, "decode"), in_keys=["z"],
+                                out_keys=[("reconstruction", obs_key)])
+
+
+FILTER_OUT_KEYS = [("posterior", "y_loc"), ("posterior", "y_scale"), ("posterior", "y"),
+                   ("posterior", "z_loc"), ("posterior", "z_scale"), ("posterior", "z"),
+                   ("prior", "z_loc"), ("prior", "z_scale")]
+
+
+class _Face(nn.Module):
+    """``forward`` = one method of the world model, so ``TensorDictModule`` can wrap it."""
+
+    def __init__(self, world_model: MultiLevelDVBF, method: str):
+        super().__init__()
+        self.world_model = world_model
+        self.method = method
+
+    def forward(self, *args):
+        return getattr(self.world_model, self.method)(*args)

@@ -1,0 +1,93 @@
+"""The multi-level DVBF's ELBO as a TorchRL ``LossModule``, weighted by REWO."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives import LossModule
+
+from mbac_dssm.modules.world_model import MultiLevelDVBF
+from mbac_dssm.objectives.constraints import REWO
+
+
+class DVBFLoss(LossModule):
+    """Negative multi-level ELBO (Appendix A.1) of a ``[B, T]`` batch, weighted by REWO.
+
+    Reads ``observation`` (``"observation"``; set ``"pixels"`` for frames) and ``action`` from the
+    input TensorDict. Returns a TensorDict with
+
+    * ``loss_rec`` = ``w_rec · rec``, ``loss_kl_z`` = ``w_kl · kl_z``, ``loss_kl_y`` = ``w_kl · kl_y``
+      where ``(w_rec, w_kl)`` is ``(1, 0)`` in REWO's initial phase and ``(λ_rec, 1)`` after;
+      their sum is the objective to minimise;
+    * detached diagnostics: ``rec`` (the reconstruction NLL, nats per step), ``kl_z``, ``kl_y``,
+      ``neg_elbo`` (``rec + kl_z + kl_y``), ``lambda_rec``, ``initial_phase``.
+
+    Call :meth:`update_constraints` with the output after each optimiser step (Algorithm 2,
+    lines 4-8 and 13).
+
+    Args:
+        world_model: the :class:`~mbac_dssm.modules.MultiLevelDVBF`.
+        rewo: the REWO controller (its state is part of this loss's ``state_dict``).
+
+    Example:
+        >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+        >>> wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,)))
+        >>> loss = DVBFLoss(wm, REWO(zeta_rec=-2.0, lambda_init=10.0))
+        >>> batch = TensorDict(observation=torch.randn(4, 10, 2), action=torch.rand(4, 10, 1),
+        ...                    batch_size=[4, 10])
+        >>> out = loss(batch)
+        >>> total = sum(v for k, v in out.items() if k.startswith("loss_"))
+        >>> total.backward(); loss.update_constraints(out)
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read from the input TensorDict.
+
+        Attributes:
+            observation: the model input, float ``[B, T, d_x]`` or uint8 ``[B, T, 3, H, W]``.
+            action: ``[B, T, d_u]``, taken at each observation.
+        """
+
+        observation: NestedKey = "observation"
+        action: NestedKey = "action"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    def __init__(self, world_model: MultiLevelDVBF, rewo: REWO):
+        super().__init__()
+        self.world_model = world_model
+        self.rewo = rewo
+        if world_model.config.pixels:
+            self.set_keys(observation="pixels")
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return [self.tensor_keys.observation, self.tensor_keys.action]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        x = tensordict.get(self.tensor_keys.observation)
+        u = tensordict.get(self.tensor_keys.action)
+        terms = self.world_model.elbo_terms(x, u)
+        w_rec, w_kl = self.rewo.weights()
+        return TensorDict({
+            "loss_rec": w_rec * terms.rec,
+            "loss_kl_z": w_kl * terms.kl_z,
+            "loss_kl_y": w_kl * terms.kl_y,
+            "rec": terms.rec.detach(),
+            "kl_z": terms.kl_z.detach(),
+            "kl_y": terms.kl_y.detach(),
+            "neg_elbo": (terms.rec + terms.kl_z + terms.kl_y).detach(),
+            "lambda_rec": torch.tensor(self.rewo.lambda_rec),
+            "initial_phase": torch.tensor(self.rewo.initial_phase),
+        }, batch_size=[])
+
+    def update_constraints(self, loss_td: TensorDictBase) -> bool:
+        """Feed this step's reconstruction error to REWO; ``True`` when the main phase begins."""
+        return self.rewo.update(loss_td.get("rec"))

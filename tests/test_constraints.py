@@ -1,0 +1,83 @@
+"""REWO and the Lagrange multipliers: Klushyn's update, its fixed point, the phase switch."""
+import pytest
+import torch
+
+from mbac_dssm.objectives import REWO, ConstraintMultiplier, klushyn_f
+
+
+def test_klushyn_f_has_the_published_form():
+    lam = torch.tensor([0.5, 2.0, 2.0])
+    delta = torch.tensor([-1.0, -1.0, 1.0])
+    f = klushyn_f(lam, delta, tau1=0.7, tau2=1.5)
+    torch.testing.assert_close(f, torch.tensor([torch.tanh(torch.tensor(0.7)).item(),
+                                                torch.tanh(torch.tensor(-0.35)).item(), -1.5]))
+
+
+def test_lambda_rises_while_the_constraint_is_violated():
+    m = ConstraintMultiplier(threshold=1.0, nu=1.0, init=2.0, tau2=1.0, ma_rate=0.0,
+                             max_log_step=10.0)
+    m.observe(1.5)  # delta = 0.5
+    m.step()
+    assert m.value.item() == pytest.approx(2.0 * torch.exp(torch.tensor(0.5)).item())
+    values = []
+    for _ in range(5):
+        m.observe(1.5)
+        values.append(m.step().item())
+    assert all(b > a for a, b in zip(values, values[1:]))
+
+
+@pytest.mark.parametrize("start", [50.0, 0.05])
+def test_lambda_relaxes_to_one_once_the_constraint_holds_and_stays(start):
+    m = ConstraintMultiplier(threshold=1.0, nu=1.0, init=start, tau1=1.0, ma_rate=0.0)
+    trace = []
+    for _ in range(2000):
+        m.observe(0.2)  # satisfied: delta = -0.8
+        trace.append(m.step().item())
+    assert trace[-1] == pytest.approx(1.0, abs=1e-4)
+    # monotone approach from either side, never crossing 1
+    if start > 1:
+        assert all(v >= 1 for v in trace) and all(b <= a for a, b in zip(trace, trace[1:]))
+    else:
+        assert all(v <= 1 for v in trace) and all(b >= a for a, b in zip(trace, trace[1:]))
+
+
+def test_lambda_fixed_point_is_one_and_the_step_is_clipped():
+    m = ConstraintMultiplier(threshold=0.0, nu=1.0, init=1.0, ma_rate=0.0)
+    m.observe(-3.0)
+    assert m.step().item() == 1.0  # f(1, δ) = 0: 1 is a fixed point
+    big = ConstraintMultiplier(threshold=0.0, nu=1.0, init=1.0, ma_rate=0.0, max_log_step=0.1)
+    big.observe(100.0)
+    assert big.step().item() == pytest.approx(torch.exp(torch.tensor(0.1)).item())
+
+
+def test_moving_average_starts_at_the_first_value_then_is_exponential():
+    m = ConstraintMultiplier(threshold=0.0, nu=1.0, init=1.0, ma_rate=0.9)
+    m.observe(10.0)
+    assert m.ma.item() == 10.0
+    m.observe(0.0)
+    assert m.ma.item() == pytest.approx(9.0)
+
+
+def test_rewo_initial_phase_until_the_average_drops_below_zeta_then_main_phase():
+    rewo = REWO(zeta_rec=1.0, nu_rec=1.0, lambda_init=10.0, ma_rate=0.5)
+    assert rewo.weights() == (1.0, 0.0)
+    for rec in (8.0, 4.0, 2.0):
+        assert rewo.update(rec) is False and rewo.initial_phase
+    switched = [rewo.update(0.0) for _ in range(3)]  # ma: 8, 6, 4, then 2, 1, 0.5
+    assert switched == [False, True, False]
+    assert not rewo.initial_phase and int(rewo.switched_at) == 5
+    w_rec, w_kl = rewo.weights()
+    assert w_kl == 1.0 and 1.0 <= w_rec < 10.0  # relaxing from lambda_init toward 1
+    for _ in range(3):  # the switch happens once: a violated constraint does not go back
+        rewo.update(50.0)
+    assert not rewo.initial_phase and rewo.lambda_rec > w_rec
+
+
+def test_rewo_state_survives_a_state_dict_round_trip():
+    a = REWO(zeta_rec=1.0, lambda_init=10.0)
+    for rec in (5.0, 0.1, 0.1, 3.0):
+        a.update(rec)
+    b = REWO(zeta_rec=1.0, lambda_init=10.0)
+    b.load_state_dict(a.state_dict())
+    assert b.initial_phase == a.initial_phase and b.lambda_rec == a.lambda_rec
+    assert int(b.updates) == 4 and b.rec.ma.item() == a.rec.ma.item()

@@ -1,0 +1,104 @@
+"""The multi-level fusion DVBF: shapes, the fusion filter, prediction, ψ, TorchRL faces."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mbac_dssm.modules import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.modules.distributions import product_of_gaussians
+from mbac_dssm.objectives import REWO, DVBFLoss
+
+
+def small(obs_shape=(2,), **kw):
+    return MultiLevelDVBF(WorldModelConfig(obs_shape=obs_shape, **kw))
+
+
+@pytest.mark.parametrize("obs_shape", [(3,), (3, 32, 32), (3, 64, 64)])
+def test_filter_gives_posteriors_for_every_step(obs_shape):
+    wm = small(obs_shape, d_y=8, d_z=6)
+    x = (torch.randint(0, 256, (2, 7, *obs_shape), dtype=torch.uint8) if len(obs_shape) == 3
+         else torch.randn(2, 7, *obs_shape))
+    out = wm.filter(x, torch.rand(2, 7, 1))
+    assert out.y.shape == (2, 7, 8) and out.z.shape == out.z_loc.shape == (2, 7, 6)
+    assert (out.z_scale > 0).all() and (out.y_loc.abs() <= 1).all()  # Tanh on the y mean
+    assert torch.equal(out.prior_loc[:, 0], torch.zeros(2, 6))  # N(0, I) at t = 1
+    assert wm.decode(out.z).shape == (2, 7, *obs_shape)
+
+
+def test_the_filter_fuses_measurement_and_transition_by_precision():
+    wm = small()
+    x, u = torch.randn(3, 5, 2), torch.rand(3, 5, 1)
+    out = wm.filter(x, u, sample_latents=False)
+    meas_loc, meas_scale = wm.z_encoder(out.y)
+    for t in range(1, 5):
+        p_loc, p_scale = wm.transition(out.z[:, t - 1], u[:, t - 1])
+        torch.testing.assert_close(out.prior_loc[:, t], p_loc)
+        loc, scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
+        torch.testing.assert_close(out.z_loc[:, t], loc)
+        torch.testing.assert_close(out.z_scale[:, t], scale)
+    init_loc, _ = wm.initial_net(out.y[:, :3].flatten(-2))
+    torch.testing.assert_close(out.z_loc[:, 0], init_loc)
+
+
+def test_predict_filters_the_context_then_rolls_the_transition_mean_open_loop():
+    wm = small()
+    x, u = torch.randn(2, 12, 2), torch.rand(2, 12, 1)
+    pred = wm.predict(x, u, context=3)
+    assert pred.shape == (2, 9, 2)
+    z = wm.filter(x[:, :3], u[:, :3], sample_latents=False).z_loc[:, -1]
+    for t in range(9):
+        z = wm.transition(z, u[:, 2 + t])[0]
+        torch.testing.assert_close(pred[:, t], wm.decode(z))
+    # the future observations are not read: changing them changes nothing
+    x2 = x.clone()
+    x2[:, 3:] = 100.0
+    torch.testing.assert_close(wm.predict(x2, u, context=3), pred)
+
+
+def test_psi_is_the_z_encoder_transition_and_initial_network():
+    wm = small()
+    psi = dict(wm.psi_named_parameters())
+    task = dict(wm.task_named_parameters())
+    assert {n.split(".")[0] for n in psi} == set(PSI_MODULES)
+    assert {n.split(".")[0] for n in task} == {"y_encoder", "x_decoder", "y_decoder"}
+    assert len(psi) + len(task) == len(list(wm.parameters()))
+
+
+def test_elbo_terms_are_finite_scalars_and_backpropagate_into_psi():
+    wm = small()
+    terms = wm.elbo_terms(torch.randn(4, 6, 2), torch.rand(4, 6, 1))
+    assert all(t.dim() == 0 and torch.isfinite(t) for t in terms)
+    terms.rec.backward()  # the reconstruction goes through z: ψ gets gradient
+    assert all(p.grad is not None and p.grad.abs().sum() > 0
+               for n, p in wm.psi_named_parameters() if "initial_net" in n or "z_encoder" in n)
+
+
+def test_tensordict_faces_write_their_documented_keys():
+    wm = small(d_z=4)
+    td = TensorDict(observation=torch.randn(3, 6, 2), action=torch.rand(3, 6, 1),
+                    batch_size=[3, 6])
+    wm.filter_module()(td)
+    assert td["posterior", "z"].shape == (3, 6, 4) and td["prior", "z_scale"].shape == (3, 6, 4)
+    step = wm.transition_module()(TensorDict(z=torch.randn(5, 4), action=torch.rand(5, 1),
+                                             batch_size=[5]))
+    assert step["next", "z"].shape == (5, 4)
+    rec = wm.decoder_module()(TensorDict(z=torch.randn(5, 4), batch_size=[5]))
+    assert rec["reconstruction", "observation"].shape == (5, 2)
+
+
+def test_dvbf_loss_weights_terms_by_rewo_phase_and_honours_set_keys():
+    wm = small()
+    loss = DVBFLoss(wm, REWO(zeta_rec=1e9, lambda_init=7.0))
+    td = TensorDict(obs=torch.randn(4, 6, 2), act=torch.rand(4, 6, 1), batch_size=[4, 6])
+    loss.set_keys(observation="obs", action="act")
+    out = loss(td)
+    assert out["loss_kl_z"] == 0 and out["loss_kl_y"] == 0 and out["initial_phase"]
+    torch.testing.assert_close(out["loss_rec"].detach(), out["rec"])
+    assert loss.update_constraints(out)  # ζ huge: the first update switches
+    out = loss(td)
+    assert not out["initial_phase"] and out["lambda_rec"] == 7.0
+    torch.testing.assert_close(out["loss_kl_z"].detach(), out["kl_z"])
+    torch.testing.assert_close(out["loss_rec"].detach(), 7.0 * out["rec"])
+    with pytest.raises(ValueError, match="accepted"):
+        loss.set_keys(pixels="pixels")
+    assert "rewo.rec.value" in loss.state_dict()
+    assert DVBFLoss(small((3, 32, 32)), REWO(1.0)).tensor_keys.observation == "pixels"
