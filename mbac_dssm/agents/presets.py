@@ -57,3 +57,34 @@ def sequence_model_preset(env: str, preset: str) -> dict:
         return dict(SEQUENCE_MODEL_PRESETS[(env, preset)])
     except KeyError:
         raise ValueError(f"no sequence-model preset for env {env!r}") from None
+
+
+# -- model-based actor-critic (Table B.3) --------------------------------------------------------
+_MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, seq_len=32,
+                  traj_len=200, collect_every=200, init_steps=4000, warmup_updates=40_000,
+                  env_steps=500_000, eval_every=20_000)
+MBAC_PRESETS: dict[tuple[str, str], dict] = {
+    ("pendulum-pixels", "full"): _MBAC_FULL,
+    ("pendulum-pixels", "cpu"): dict(d_y=16, d_z=6, conv_channels=(16, 32, 64), batch_size=16,
+                                     seq_len=32, traj_len=100, collect_every=100,
+                                     init_steps=2000, warmup_updates=1500, env_steps=40_000,
+                                     eval_every=8000, imagine_starts=256),
+    ("pendulum-state", "full"): dict(d_y=8, d_z=4, batch_size=128, seq_len=32, traj_len=200,
+                                     collect_every=200, init_steps=4000, warmup_updates=10_000,
+                                     env_steps=100_000, eval_every=10_000),
+    ("pendulum-state", "cpu"): dict(d_y=8, d_z=4, batch_size=64, seq_len=32, traj_len=200,
+                                    collect_every=100, init_steps=4000, warmup_updates=3000,
+                                    env_steps=100_000, eval_every=10_000, imagine_starts=256),
+}
+MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
+MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]
+
+
+def mbac_preset(env: str, preset: str) -> dict:
+    """The MBAC loop's defaults for ``env`` under ``preset`` (on top of the sequence model's)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
+    try:
+        return dict(MBAC_PRESETS[(env, preset)])
+    except KeyError:
+        raise ValueError(f"no MBAC preset for env {env!r}") from None

@@ -26,14 +26,19 @@ class WorldModelTrainer:
         loss: the :class:`~mbac_dssm.objectives.DVBFLoss` (holds the world model and REWO).
         optimizer: built on :func:`~mbac_dssm.objectives.world_model_param_groups`.
         curriculum: the :class:`~mbac_dssm.objectives.BayesianUpdateLoss` for ``bu``, else None.
+        extra_losses: more ``LossModule``s evaluated on the batch after the ELBO (which has
+            written the posterior latents into it), e.g. the reward model's; their parameters
+            must be in ``optimizer``.
         grad_clip: max global gradient norm (None: no clipping).
     """
 
     def __init__(self, loss: DVBFLoss, optimizer: torch.optim.Optimizer, *,
-                 curriculum: BayesianUpdateLoss | None = None, grad_clip: float | None = 100.0):
+                 curriculum: BayesianUpdateLoss | None = None, extra_losses=(),
+                 grad_clip: float | None = 100.0):
         self.loss = loss
         self.optimizer = optimizer
         self.curriculum = curriculum
+        self.extra_losses = list(extra_losses)
         self.grad_clip = grad_clip
         set_phase_lr(optimizer, initial_phase=loss.rewo.initial_phase)
 
@@ -44,6 +49,8 @@ class WorldModelTrainer:
     def losses(self, batch: TensorDictBase) -> tuple[torch.Tensor, TensorDictBase]:
         """The objective and the logged terms of one batch (no step taken)."""
         out = self.loss(batch)
+        for extra in self.extra_losses:
+            out.update(extra(batch))
         if self.curriculum is not None:
             out.update(self.curriculum())
         total = sum(v for k, v in out.items() if k.startswith("loss_"))
@@ -69,7 +76,7 @@ class WorldModelTrainer:
         if switched:
             set_phase_lr(self.optimizer, initial_phase=False)
         logs = {k: float(v.detach()) for k, v in out.items() if v.numel() == 1}
-        logs.update(loss=float(total), grad_norm=float(grad_norm),
+        logs.update(loss=float(total.detach()), grad_norm=float(grad_norm),
                     rec_ma=float(self.loss.rewo.rec.ma))
         if self.curriculum is not None:
             logs["cur_ma"] = float(self.curriculum.multiplier.ma)

@@ -188,21 +188,36 @@ class MultiLevelDVBF(nn.Module):
         """
         y_loc, y_scale = self.encode(x)
         y = sample(y_loc, y_scale) if sample_latents else y_loc
+        z_loc, z_scale, z, prior_loc, prior_scale = self.filter_y(y, action,
+                                                                  sample_latents=sample_latents)
+        return FilterOutput(y_loc, y_scale, y, z_loc, z_scale, z, prior_loc, prior_scale)
+
+    def filter_y(self, y: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
+                 ) -> tuple[torch.Tensor, ...]:
+        """The z-level of :meth:`filter` from auxiliary observations ``y`` ``[B, T, d_y]``.
+
+        Returns ``(z_loc, z_scale, z, prior_loc, prior_scale)``, each ``[B, T, d_z]``.
+        """
         meas_loc, meas_scale = self.z_encoder(y)  # q_meas for all steps at once
         z_loc, z_scale = self.initial_state(y)
         z = sample(z_loc, z_scale) if sample_latents else z_loc
-        zeros = torch.zeros_like(z_loc)
         locs, scales, zs = [z_loc], [z_scale], [z]
-        prior_locs, prior_scales = [zeros], [torch.ones_like(z_scale)]
-        for t in range(1, x.shape[1]):
+        prior_locs, prior_scales = [torch.zeros_like(z_loc)], [torch.ones_like(z_scale)]
+        for t in range(1, y.shape[1]):
             p_loc, p_scale = self.transition(z, action[:, t - 1])
             z_loc, z_scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
             z = sample(z_loc, z_scale) if sample_latents else z_loc
             locs.append(z_loc), scales.append(z_scale), zs.append(z)
             prior_locs.append(p_loc), prior_scales.append(p_scale)
         stack = lambda seq: torch.stack(seq, dim=1)  # noqa: E731
-        return FilterOutput(y_loc, y_scale, y, stack(locs), stack(scales), stack(zs),
-                            stack(prior_locs), stack(prior_scales))
+        return (stack(locs), stack(scales), stack(zs), stack(prior_locs), stack(prior_scales))
+
+    def fuse(self, y: torch.Tensor, z_prev: torch.Tensor, action_prev: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One fusion step ``q(z_t) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``."""
+        p_loc, p_scale = self.transition(z_prev, action_prev)
+        m_loc, m_scale = self.z_encoder(y)
+        return product_of_gaussians(m_loc, m_scale, p_loc, p_scale)
 
     # -- generation ---------------------------------------------------------------------------
     def decode(self, z: torch.Tensor, *, sample_y: bool = False) -> torch.Tensor:
@@ -250,15 +265,16 @@ class MultiLevelDVBF(nn.Module):
         return self.decode(z)
 
     # -- the loss terms -----------------------------------------------------------------------
-    def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
-                   ) -> ELBOTerms:
+    def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
+                   return_latents: bool = False):
         """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step.
 
         Reconstruction goes through the whole latent path ``x → y → z → ŷ → x̂`` with
         ``ŷ ~ p(y | z)``, so that it trains ψ too (the initial phase of REWO relies on it). With
         ``p(y | z)`` also serving as the auxiliary reverse model of ``q(y | x)``, ``-(rec + kl_z +
         kl_y)`` is a lower bound of ``log p(x_{1:T} | u_{1:T}) / T`` (docs/method.md).
-        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate).
+        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate);
+        ``return_latents=True`` returns ``(terms, z)`` with the posterior draws ``z``.
         """
         out = self.filter(x, action, sample_latents=sample_latents)
         target = self.preprocess(x)
@@ -270,7 +286,8 @@ class MultiLevelDVBF(nn.Module):
         kl_z = torch.cat([kl_to_standard_normal(out.z_loc[:, :1], out.z_scale[:, :1]),
                           kl_diag_gaussians(out.z_loc[:, 1:], out.z_scale[:, 1:],
                                             out.prior_loc[:, 1:], out.prior_scale[:, 1:])], dim=1)
-        return ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean())
+        terms = ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean())
+        return (terms, out.z) if return_latents else terms
 
 
     # -- TorchRL faces ------------------------------------------------------------------------

@@ -27,6 +27,10 @@ class DVBFLoss(LossModule):
     Call :meth:`update_constraints` with the output after each optimiser step (Algorithm 2,
     lines 4-8 and 13).
 
+    Like TorchRL's ``DreamerModelLoss``, it also writes the sampled posterior latents into the
+    *input* TensorDict under ``posterior`` (``("posterior", "z")`` by default, ``[B, T, d_z]``,
+    with gradients) so that losses downstream (the reward model, the actor-critic) reuse them.
+
     Args:
         world_model: the :class:`~mbac_dssm.modules.MultiLevelDVBF`.
         rewo: the REWO controller (its state is part of this loss's ``state_dict``).
@@ -49,10 +53,12 @@ class DVBFLoss(LossModule):
         Attributes:
             observation: the model input, float ``[B, T, d_x]`` or uint8 ``[B, T, 3, H, W]``.
             action: ``[B, T, d_u]``, taken at each observation.
+            posterior: where the posterior latents are written (output).
         """
 
         observation: NestedKey = "observation"
         action: NestedKey = "action"
+        posterior: NestedKey = ("posterior", "z")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -74,7 +80,8 @@ class DVBFLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x = tensordict.get(self.tensor_keys.observation)
         u = tensordict.get(self.tensor_keys.action)
-        terms = self.world_model.elbo_terms(x, u)
+        terms, z = self.world_model.elbo_terms(x, u, return_latents=True)
+        tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
         return TensorDict({
             "loss_rec": w_rec * terms.rec,

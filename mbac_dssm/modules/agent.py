@@ -1,0 +1,74 @@
+"""The agent's networks in latent space (thesis §2.4.4, Table B.3): reward, actor, critic.
+
+All read the latent state under the key ``"z"``:
+
+* reward model ``r(z, u)``: ``TensorDictModule`` in ``["z", "action"]`` out ``["reward"]``;
+* actor ``π(u | z)``: a TorchRL ``ProbabilisticActor`` with a tanh-squashed Gaussian, in ``["z"]``
+  out ``["action"]`` (``"loc"``, ``"scale"`` as intermediate keys);
+* critic ``V(z)``: a TorchRL ``ValueOperator``, in ``["z"]`` out ``["state_value"]``.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+
+from mbac_dssm.modules.networks import mlp
+
+
+class RewardModel(nn.Module):
+    """``r(z, u)``: an MLP (Table B.3: 256-256, ReLU) over the latent state and the action."""
+
+    def __init__(self, d_z: int, d_u: int, hidden: Sequence[int] = (256, 256)):
+        super().__init__()
+        self.net = mlp(d_z + d_u, 1, hidden)
+
+    def forward(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([z, u], dim=-1))
+
+
+def make_reward_module(d_z: int, d_u: int, hidden: Sequence[int] = (256, 256)
+                       ) -> TensorDictModule:
+    """The reward model with keys: in ``["z", "action"]``, out ``["reward"]``."""
+    return TensorDictModule(RewardModel(d_z, d_u, hidden), in_keys=["z", "action"],
+                            out_keys=["reward"])
+
+
+class _ScaleFloor(nn.Module):
+    """Keeps the actor's scale at least ``min_scale`` (a never-collapsing exploration)."""
+
+    def __init__(self, min_scale: float):
+        super().__init__()
+        self.min_scale = min_scale
+
+    def forward(self, loc, scale):
+        return loc, scale + self.min_scale
+
+
+def make_actor(d_z: int, action_spec: Bounded, hidden: Sequence[int] = (128, 128), *,
+               min_scale: float = 1e-2) -> ProbabilisticActor:
+    """``π(u | z)``: MLP (Table B.3: 128-128) → ``(loc, scale)`` → ``TanhNormal`` in the
+    action box. ``ExplorationType.RANDOM`` samples (reparameterised), ``DETERMINISTIC`` takes
+    the mode."""
+    d_u = action_spec.shape[-1]
+    net = nn.Sequential(mlp(d_z, 2 * d_u, hidden),
+                        NormalParamExtractor(scale_mapping="biased_softplus_1.0"))
+    module = TensorDictModule(nn.Sequential(net), in_keys=["z"], out_keys=["loc", "scale"])
+    floor = TensorDictModule(_ScaleFloor(min_scale), in_keys=["loc", "scale"],
+                             out_keys=["loc", "scale"])
+    from tensordict.nn import TensorDictSequential
+
+    return ProbabilisticActor(
+        TensorDictSequential(module, floor), in_keys=["loc", "scale"], out_keys=["action"],
+        spec=action_spec, distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False, default_interaction_type="random")
+
+
+def make_critic(d_z: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:
+    """``V(z)``: MLP (Table B.3: 256-256), in ``["z"]`` out ``["state_value"]``."""
+    return ValueOperator(mlp(d_z, 1, hidden), in_keys=["z"], out_keys=["state_value"])

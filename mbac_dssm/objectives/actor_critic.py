@@ -1,0 +1,127 @@
+"""Actor-critic in imagined latent rollouts (thesis §2.4.4, Algorithm 1 lines 7-11)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictParams
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import LossModule, ValueEstimators
+from torchrl.objectives.utils import hold_out_net
+
+
+class ImaginedActorCriticLoss(LossModule):
+    """Actor and critic losses on H-step rollouts imagined from posterior latents.
+
+    From the latents ``z`` of replayed sequences (detached), the actor acts for ``horizon`` steps
+    inside ``imagined_env`` (the learnt transition and reward; their parameters are held out, so
+    only the actor and critic learn here). λ-returns come from TorchRL's TD(λ) estimator,
+    bootstrapped with the *target* critic. The actor maximises the discounted λ-returns by
+    back-propagating through the learnt dynamics; the critic regresses on them.
+
+    Returns ``loss_actor``, ``loss_value`` and detached ``imagined_reward`` (mean per step),
+    ``lambda_return``, ``state_value`` and ``action_scale``.
+
+    Args:
+        actor: TorchRL probabilistic actor reading ``"z"`` (sampled with ``ExplorationType.RANDOM``).
+        critic: ``ValueOperator`` reading ``"z"``, writing ``"state_value"``. A target copy is
+            created (``target_value_network_params``); update it with
+            :class:`torchrl.objectives.SoftUpdate`.
+        imagined_env: e.g. :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv`.
+        horizon: imagination steps H.
+        gamma, lmbda: discount and λ of the returns.
+
+    Example:
+        >>> loss = ImaginedActorCriticLoss(actor, critic, env, horizon=15)    # doctest: +SKIP
+        >>> out = loss(TensorDict(z=posterior_z, batch_size=[N]))
+        >>> (out["loss_actor"] + out["loss_value"]).backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys of the input and of the imagined trajectories.
+
+        Attributes:
+            state: the latent start states in the input TensorDict (any batch shape). Inside
+                imagination (the env, the actor, the critic) the latent is always ``"z"``.
+            reward: the imagined reward (under ``"next"``).
+            value: the critic's output.
+            done, terminated: flags of the imagined steps (never set).
+        """
+
+        state: NestedKey = "z"
+        reward: NestedKey = "reward"
+        value: NestedKey = "state_value"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    default_value_estimator = ValueEstimators.TDLambda
+    actor_network: TensorDictModule
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(self, actor: TensorDictModule, critic: TensorDictModule, imagined_env: EnvBase,
+                 *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95):
+        super().__init__()
+        self.actor_network = actor
+        self.convert_to_functional(critic, "value_network", create_target_params=True)
+        self.imagined_env = imagined_env
+        self.horizon = int(horizon)
+        self.gamma, self.lmbda = float(gamma), float(lmbda)
+        self.make_value_estimator(ValueEstimators.TDLambda, gamma=self.gamma, lmbda=self.lmbda)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(reward=self.tensor_keys.reward,
+                                           value=self.tensor_keys.value,
+                                           done=self.tensor_keys.done,
+                                           terminated=self.tensor_keys.terminated)
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        from torchrl.objectives.value import TDLambdaEstimator
+
+        hyperparams.setdefault("gamma", self.gamma)
+        hyperparams.setdefault("lmbda", self.lmbda)
+        self._value_estimator = TDLambdaEstimator(value_network=None, vectorized=True,
+                                                  differentiable=True, **hyperparams)
+        self._forward_value_estimator_keys()
+        return self
+
+    def _values(self, states: TensorDictBase, target: bool) -> torch.Tensor:
+        params = self.target_value_network_params if target else self.value_network_params
+        with params.to_module(self.value_network):
+            return self.value_network(states.select("z").clone(False)).get(self.tensor_keys.value)
+
+    def imagine(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """``[N, H]`` imagined steps from the (flattened, detached) start latents."""
+        z = tensordict.get(self.tensor_keys.state).detach()
+        start = TensorDict(z=z.reshape(-1, z.shape[-1]), batch_size=[z[..., 0].numel()])
+        with hold_out_net(self.imagined_env), set_exploration_type(ExplorationType.RANDOM):
+            start = self.imagined_env.reset(start)
+            return self.imagined_env.rollout(self.horizon, policy=self.actor_network,
+                                             auto_reset=False, tensordict=start)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        traj = self.imagine(tensordict)
+        next_value = self._values(traj.get("next"), target=True)  # V_target(z_{t+1})
+        lambda_return = self.value_estimator.value_estimate(traj, next_value=next_value)
+        discount = torch.full_like(lambda_return, self.gamma)
+        discount[:, 0] = 1.0
+        discount = discount.cumprod(dim=1)
+        loss_actor = -(discount * lambda_return).mean()
+        value = self._values(traj.detach(), target=False)  # V(z_t) on imagined states
+        loss_value = 0.5 * (discount * (value - lambda_return.detach()).pow(2)).mean()
+        return TensorDict({
+            "loss_actor": loss_actor, "loss_value": loss_value,
+            "imagined_reward": traj.get(("next", self.tensor_keys.reward)).mean().detach(),
+            "lambda_return": lambda_return.mean().detach(),
+            "state_value": value.mean().detach(),
+            "action_scale": traj.get("scale").mean().detach() if "scale" in traj.keys()
+            else torch.tensor(float("nan")),
+        }, batch_size=[])

@@ -1,0 +1,158 @@
+"""Model-based actor-critic parts: imagination, λ-returns, online filtering, the full loop."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from mbac_dssm.agents.checkpoint import load_checkpoint
+from mbac_dssm.agents.imagined_env import LatentImaginationEnv
+from mbac_dssm.agents.online_filter import acting_env, acting_policy
+from mbac_dssm.envs import make_env
+from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.modules.agent import make_actor, make_critic, make_reward_module
+from mbac_dssm.objectives.actor_critic import ImaginedActorCriticLoss
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def world_model(obs_shape=(2,), d_z=4):
+    return MultiLevelDVBF(WorldModelConfig(obs_shape=obs_shape, d_z=d_z, conv_channels=(8, 8, 8)))
+
+
+class _Const(nn.Module):
+    def __init__(self, value):
+        super().__init__()
+        self.value = value
+        self.dummy = nn.Parameter(torch.zeros(()))
+
+    def forward(self, z, *rest):
+        return torch.full((*z.shape[:-1], 1), self.value) + 0 * self.dummy
+
+
+def test_imagined_env_rolls_latents_and_lets_gradients_reach_the_actor_only():
+    wm = world_model()
+    env = LatentImaginationEnv(wm, make_reward_module(4, 1))
+    actor = make_actor(4, env.action_spec)
+    start = env.reset(TensorDict(z=torch.randn(6, 4), batch_size=[6]))
+    td = env.rollout(7, policy=actor, auto_reset=False, tensordict=start)
+    assert td["next", "z"].shape == (6, 7, 4) and td["next", "reward"].shape == (6, 7, 1)
+    assert torch.equal(td["z"][:, 1:], td["next", "z"][:, :-1])  # a chain of latent steps
+    assert not td["next", "done"].any()
+    prior = env.reset()
+    assert prior["z"].shape == (4,)  # no TensorDict: start from N(0, I)
+
+
+def test_lambda_returns_match_the_closed_form_for_constant_reward_and_value():
+    wm = world_model()
+    reward = TensorDictModule(_Const(1.0), in_keys=["z", "action"], out_keys=["reward"])
+    env = LatentImaginationEnv(wm, reward)
+    critic = TensorDictModule(_Const(10.0), in_keys=["z"], out_keys=["state_value"])
+    gamma, lmbda, horizon = 0.9, 0.8, 5
+    loss = ImaginedActorCriticLoss(make_actor(4, env.action_spec), critic, env,
+                                   horizon=horizon, gamma=gamma, lmbda=lmbda)
+    out = loss(TensorDict(z=torch.randn(3, 4), batch_size=[3]))
+    g = 1.0 + gamma * 10.0  # G_{H-1}
+    returns = [g]
+    for _ in range(horizon - 1):  # G_t = r + γ((1-λ) V + λ G_{t+1})
+        g = 1.0 + gamma * ((1 - lmbda) * 10.0 + lmbda * g)
+        returns.append(g)
+    assert out["lambda_return"].item() == pytest.approx(sum(returns) / horizon, rel=1e-5)
+    assert out["imagined_reward"].item() == pytest.approx(1.0)
+
+
+def test_actor_critic_loss_trains_actor_and_critic_but_not_the_world_model():
+    wm = world_model()
+    reward = make_reward_module(4, 1)
+    env = LatentImaginationEnv(wm, reward)
+    actor, critic = make_actor(4, env.action_spec), make_critic(4)
+    loss = ImaginedActorCriticLoss(actor, critic, env, horizon=6)
+    out = loss(TensorDict(z=torch.randn(2, 5, 4), batch_size=[2, 5]))
+    (out["loss_actor"] + out["loss_value"]).backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in actor.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in critic.parameters())
+    assert all(p.grad is None for p in wm.parameters())
+    assert all(p.grad is None for p in reward.parameters())
+    assert all(p.requires_grad for p in wm.parameters())  # held out only during the loss
+    loss.set_keys(state="latent")
+    assert loss(TensorDict(latent=torch.randn(3, 4), batch_size=[3]))["loss_actor"].isfinite()
+
+
+@pytest.mark.parametrize("name", ["pendulum-state", "pendulum-pixels"])
+def test_online_filter_gives_the_training_filters_posterior_while_acting(name):
+    pixels = name.endswith("pixels")
+    wm = world_model((3, 32, 32) if pixels else (2,))
+    env = acting_env(make_env(name, seed=0, max_steps=10), wm)
+    policy = acting_policy(wm, make_actor(4, env.action_spec), "pixels" if pixels else
+                           "observation")
+    td = env.rollout(10, policy=policy)
+    key = "pixels" if pixels else "observation"
+    offline = wm.filter(td[key][None], td["action"][None], sample_latents=False).z_loc[0]
+    k = wm.config.k_init
+    torch.testing.assert_close(td["z"][k - 1:], offline[k - 1:], atol=1e-5, rtol=1e-5)
+    td2 = env.rollout(4, policy=policy)  # a new episode restarts the filter
+    assert td2["filter_t"][0].item() == 0
+
+
+def _mbac_args(out, env_steps):
+    return [sys.executable, str(ROOT / "recipes" / "pixel_pendulum_mbac.py"), "--env",
+            "pendulum-pixels", "--out", str(out), "--env-steps", str(env_steps),
+            "--init-steps", "40", "--warmup-updates", "4", "--traj-len", "20",
+            "--collect-every", "3", "--eval-every", "160", "--eval-episodes", "1",
+            "--checkpoint-every", "2", "--batch-size", "4", "--seq-len", "8",
+            "--d-y", "4", "--d-z", "3", "--conv-channels", "8", "8", "8", "--threads", "1",
+            "--no-progress"]
+
+
+def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_kill(tmp_path):
+    out = tmp_path / "run"
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    # 1. start a run and kill it once it has checkpointed inside the main loop
+    proc = subprocess.Popen(_mbac_args(out, 2000), env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    ckpt = out / "checkpoint.pt"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if ckpt.exists():
+            try:
+                state = load_checkpoint(ckpt)
+            except Exception:  # noqa: BLE001 - being replaced right now
+                state = None
+            if state and state["counters"]["episodes"] >= 3:
+                break
+        if proc.poll() is not None:
+            pytest.fail(f"run ended before it could be killed: {proc.stderr.read()[-2000:]}")
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    before = load_checkpoint(ckpt)
+    assert before["counters"]["updates"] >= 4 and not (out / "summary.json").exists()
+    # 2. resume: continues from the checkpoint with the replay buffer intact, then finishes
+    resumed = subprocess.run([*_mbac_args(out, 480)[:2], "--resume", str(out), "--env-steps",
+                              "480", "--no-progress"], env=env, capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    after = load_checkpoint(ckpt)
+    assert summary["env_steps"] >= 480 and after["counters"]["updates"] > before["counters"][
+        "updates"]
+    assert after["counters"]["episodes"] > before["counters"]["episodes"]
+    assert summary["random_return"] >= 0 and "eval_return" in summary
+    from mbac_dssm.agents.mbac import make_replay_buffer
+    replay = make_replay_buffer(out / "replay", 150_000, 8)
+    replay.loads(out / "replay")
+    assert len(replay) == after["counters"]["decisions"]
+    eps = replay.storage[: len(replay)]["episode"]
+    assert torch.equal(eps.unique(), torch.arange(after["counters"]["episodes"]))
+    for name in ("rewards.png", "rollout.gif", "eval.json", "world_model_curves.png"):
+        assert (out / name).stat().st_size > 0
+    # 3. the checkpoint carries what transfer needs
+    assert {"psi_star", "fisher", "agent", "world_model_config"} <= set(after)
