@@ -18,7 +18,16 @@ T = TypeVar("T")
 
 
 def field_docs(cls: type) -> dict[str, str]:
-    """``{field: docstring}`` for the string literals that follow fields in ``cls``'s source."""
+    """``{field: docstring}`` for the string literals that follow fields in the source of
+    ``cls`` and of its dataclass bases (a subclass's docstring wins)."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(klass):
+            docs.update(_own_field_docs(klass))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
     try:
         source = textwrap.dedent(inspect.getsource(cls))
     except (OSError, TypeError):
@@ -73,3 +82,15 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, **parser_kwarg
         v = getattr(args, f.name)
         values[f.name] = tuple(v) if isinstance(v, list) else v
     return cls(**values)
+
+
+def fill_unset(config: T, defaults: dict, **updates) -> T:
+    """A copy of dataclass ``config`` whose ``None`` fields take ``defaults``' values, then
+    ``updates``; tuple-typed values given as lists become tuples."""
+    values = {}
+    for f in dataclasses.fields(config):
+        v = getattr(config, f.name)
+        v = defaults.get(f.name) if v is None else v
+        values[f.name] = tuple(v) if isinstance(v, list) else v
+    values.update(updates)
+    return dataclasses.replace(config, **values)

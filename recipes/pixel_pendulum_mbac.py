@@ -33,7 +33,7 @@ from mbac_dssm.agents.presets import default_preset, mbac_preset, sequence_model
 from mbac_dssm.agents.transfer import (check_transferable, load_psi, transfer_payload,
                                        world_model_fisher)
 from mbac_dssm.agents.world_model_training import WorldModelTrainer
-from mbac_dssm.cli import parse_config
+from mbac_dssm.cli import fill_unset, parse_config
 from mbac_dssm.data import episode_to_steps, obs_key_for
 from mbac_dssm.envs import ENV_NAMES, get_task, make_env, standard_episode_steps
 from mbac_dssm.envs.policies import UniformRandomPolicy
@@ -145,12 +145,8 @@ def resolve(cfg: Config) -> Config:
     device = cfg.device or ("cuda" if torch.cuda.is_available() else "cpu")
     preset = cfg.preset or default_preset(device)
     values = {**sequence_model_preset(cfg.env, preset), **mbac_preset(cfg.env, preset)}
-    filled = {k: (v if v is not None else values.get(k)) for k, v in dataclasses.asdict(cfg).items()}
-    filled.update(device=device, preset=preset)
-    filled["out"] = cfg.out or f"runs/mbac-{cfg.env}-{cfg.method}-s{cfg.seed}"
-    if filled["conv_channels"] is not None:
-        filled["conv_channels"] = tuple(filled["conv_channels"])
-    return Config(**filled)
+    return fill_unset(cfg, values, device=device, preset=preset,
+                      out=cfg.out or f"runs/mbac-{cfg.env}-{cfg.method}-s{cfg.seed}")
 
 
 class Run:

@@ -26,7 +26,7 @@ from mbac_dssm.agents.presets import PRESETS, default_preset, sequence_model_pre
 from mbac_dssm.agents.transfer import (check_transferable, load_psi, transfer_payload,
                                        world_model_fisher)
 from mbac_dssm.agents.world_model_training import WorldModelTrainer
-from mbac_dssm.cli import parse_config
+from mbac_dssm.cli import fill_unset, parse_config
 from mbac_dssm.data import SequenceDataset, collect_dataset
 from mbac_dssm.envs import ENV_NAMES
 from mbac_dssm.evaluation.plots import plot_curves
@@ -34,6 +34,10 @@ from mbac_dssm.evaluation.report import heldout_elbo, sequence_model_report
 from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.objectives import (METHODS, REWO, BayesianUpdateLoss, DVBFLoss,
                                   world_model_param_groups)
+
+
+MSE_HORIZON = 30
+"""open-loop steps of the MSE-30 metric (§4.2.2)"""
 
 
 @dataclasses.dataclass
@@ -129,14 +133,9 @@ def resolve(cfg: Config) -> Config:
     preset = cfg.preset or default_preset(device)
     if preset not in PRESETS:
         raise SystemExit(f"error: unknown --preset {preset!r}; choose one of {list(PRESETS)}")
-    values = sequence_model_preset(cfg.env, preset)
-    filled = {k: (v if v is not None else values.get(k)) for k, v in dataclasses.asdict(cfg).items()}
-    filled.update(device=device, preset=preset)
-    filled["data"] = cfg.data or f"data/{cfg.env}-{preset}"
-    filled["out"] = cfg.out or f"runs/seq-{cfg.env}-{cfg.method}-s{cfg.seed}"
-    if filled["conv_channels"] is not None:
-        filled["conv_channels"] = tuple(filled["conv_channels"])
-    return Config(**filled)
+    return fill_unset(cfg, sequence_model_preset(cfg.env, preset), device=device, preset=preset,
+                      data=cfg.data or f"data/{cfg.env}-{preset}",
+                      out=cfg.out or f"runs/seq-{cfg.env}-{cfg.method}-s{cfg.seed}")
 
 
 def open_or_collect(cfg: Config) -> SequenceDataset:
@@ -167,6 +166,9 @@ def main(cfg: Config) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     dataset = open_or_collect(cfg)
+    if dataset.steps < cfg.k_init + MSE_HORIZON or dataset.steps < cfg.seq_len:
+        raise SystemExit(f"error: {dataset.path} has episodes of {dataset.steps} steps; MSE-30 "
+                         f"needs {cfg.k_init + MSE_HORIZON} and --seq-len {cfg.seq_len}")
     key = dataset.obs_key
     world_model = build_world_model(cfg, dataset)
 

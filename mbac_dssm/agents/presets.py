@@ -49,14 +49,18 @@ def default_preset(device: str) -> str:
     return "full" if str(device).startswith("cuda") else "cpu"
 
 
-def sequence_model_preset(env: str, preset: str) -> dict:
-    """The defaults for ``env`` under ``preset``."""
+def _lookup(table: dict, env: str, preset: str, what: str) -> dict:
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
     try:
-        return dict(SEQUENCE_MODEL_PRESETS[(env, preset)])
+        return dict(table[(env, preset)])
     except KeyError:
-        raise ValueError(f"no sequence-model preset for env {env!r}") from None
+        raise ValueError(f"no {what} preset for env {env!r}") from None
+
+
+def sequence_model_preset(env: str, preset: str) -> dict:
+    """The sequence-model defaults for ``env`` under ``preset``."""
+    return _lookup(SEQUENCE_MODEL_PRESETS, env, preset, "sequence-model")
 
 
 # -- model-based actor-critic (Table B.3) --------------------------------------------------------
@@ -82,9 +86,4 @@ MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels"
 
 def mbac_preset(env: str, preset: str) -> dict:
     """The MBAC loop's defaults for ``env`` under ``preset`` (on top of the sequence model's)."""
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {list(PRESETS)}")
-    try:
-        return dict(MBAC_PRESETS[(env, preset)])
-    except KeyError:
-        raise ValueError(f"no MBAC preset for env {env!r}") from None
+    return _lookup(MBAC_PRESETS, env, preset, "MBAC")

@@ -1,0 +1,114 @@
+"""The sequence-model recipe end to end on tiny data, its checks, and a learning test."""
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from mbac_dssm.agents.checkpoint import load_checkpoint
+from mbac_dssm.agents.transfer import TransferMismatchError
+from mbac_dssm.agents.world_model_training import NonFiniteLossError, WorldModelTrainer
+from mbac_dssm.data import collect_dataset
+from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.objectives import REWO, DVBFLoss, world_model_param_groups
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+import train_sequence_model as seq  # noqa: E402
+
+SMALL = dict(batch_size=8, seq_len=10, val_every=5, log_every=1, fisher_batches=1,
+             progress=False, threads=1)
+
+
+@pytest.fixture(scope="module")
+def tiny_state_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("d") / "pend"
+    collect_dataset("pendulum-state", episodes=12, steps=40, out=out, seed=0, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def base_run(tiny_state_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("r") / "base"
+    summary = seq.main(seq.Config(env="pendulum-state", data=str(tiny_state_data), out=str(out),
+                                  updates=10, d_z=3, **SMALL))
+    return out, summary
+
+
+def test_recipe_writes_summary_checkpoint_fisher_and_pictures(base_run):
+    out, summary = base_run
+    for key in ("mse30", "mse30_naive", "nll", "kl_z", "probe_r2", "updates", "wall_s"):
+        assert key in summary
+    assert set(summary["probe_r2"]) == {"angle", "velocity"} and summary["updates"] == 10
+    assert json.loads((out / "summary.json").read_text())["mse30"] == summary["mse30"]
+    ckpt = load_checkpoint(out / "checkpoint.pt")  # weights_only=True
+    assert {"world_model", "trainer", "config", "psi_star", "fisher"} <= set(ckpt)
+    assert set(ckpt["fisher"]) == {n for n in ckpt["world_model"] if n.split(".")[0] in
+                                   ("z_encoder", "transition", "initial_net")}
+    assert "rewo" in ckpt["trainer"] and "_initial_phase" in ckpt["trainer"]["rewo"]
+    for name in ("reconstructions.png", "latent_manifold.png", "training_curves.png",
+                 "validation_curves.png"):
+        assert (out / name).stat().st_size > 5000
+    assert list((out / "logs").rglob("*.csv"))  # TorchRL's CSV logger
+
+
+def test_transfer_with_other_latent_sizes_stops_before_training_naming_them(base_run, tmp_path):
+    out, _ = base_run
+    cart = tmp_path / "cart"
+    collect_dataset("cartpole-state", episodes=4, steps=40, out=cart, progress=False)
+    with pytest.raises(TransferMismatchError, match="d_z: base 3 vs target 4"):
+        seq.main(seq.Config(env="cartpole-state", data=str(cart), out=str(tmp_path / "t"),
+                            updates=5, d_z=4, method="bu", init_from=str(out / "checkpoint.pt"),
+                            **SMALL))
+    assert not (tmp_path / "t" / "checkpoint.pt").exists()
+
+
+def test_bu_transfer_loads_psi_and_keeps_it_close(base_run, tmp_path):
+    out, _ = base_run
+    cart = tmp_path / "cart"
+    collect_dataset("cartpole-state", episodes=4, steps=40, out=cart, progress=False)
+    summary = seq.main(seq.Config(env="cartpole-state", data=str(cart), out=str(tmp_path / "t"),
+                                  updates=6, d_z=3, method="bu",
+                                  init_from=str(out / "checkpoint.pt"), **SMALL))
+    assert summary["method"] == "bu"
+    base = load_checkpoint(out / "checkpoint.pt")
+    target = load_checkpoint(tmp_path / "t" / "checkpoint.pt")
+    moved = max((target["world_model"][n] - base["world_model"][n]).abs().max().item()
+                for n in base["psi_star"])
+    assert 0 < moved < 0.05  # loaded, then nudged with a scaled-down learning rate
+    assert "curriculum" in target["trainer"]
+
+
+def test_method_without_base_and_unknown_env_are_refused(tmp_path):
+    with pytest.raises(SystemExit, match="needs --init-from"):
+        seq.main(seq.Config(env="pendulum-state", method="pt", out=str(tmp_path)))
+    with pytest.raises(SystemExit, match="unknown --env"):
+        seq.main(seq.Config(env="acrobot", out=str(tmp_path)))
+
+
+def test_a_nan_loss_stops_training_with_a_message_and_leaves_weights_alone():
+    wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,)))
+    trainer = WorldModelTrainer(DVBFLoss(wm, REWO(-2.0)),
+                                torch.optim.Adam(world_model_param_groups(wm, 1e-3)))
+    before = {n: p.detach().clone() for n, p in wm.named_parameters()}
+    x = torch.randn(2, 6, 2)
+    x[0, 3, 1] = math.nan
+    with pytest.raises(NonFiniteLossError, match="NaN"):
+        trainer.step(TensorDict(observation=x, action=torch.rand(2, 6, 1), batch_size=[2, 6]))
+    assert all(torch.equal(p, before[n]) for n, p in wm.named_parameters())
+
+
+@pytest.mark.slow
+def test_pendulum_state_model_learns_the_hidden_velocity_in_two_minutes(tmp_path):
+    """A real (small) training run: the linear probe must find the velocity the model inferred,
+    and open-loop prediction must beat the naive predictor clearly."""
+    data = tmp_path / "pend"
+    collect_dataset("pendulum-state", episodes=300, steps=50, out=data, seed=0, progress=False)
+    summary = seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "r"),
+                                  updates=1500, minutes=2.0, batch_size=32, seq_len=32,
+                                  val_every=10_000, log_every=100, fisher_batches=1,
+                                  progress=False, ma_rate=0.95))
+    assert summary["probe_r2"]["velocity"] > 0.5, summary
+    assert summary["mse30"] < 0.5 * summary["mse30_naive"], summary
