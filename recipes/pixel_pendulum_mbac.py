@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
 from mbac_dssm.agents.checkpoint import load_checkpoint, save_checkpoint
@@ -81,6 +82,10 @@ class Config:
     """updates between collected trajectories (Table B.3: 200)"""
     init_steps: int | None = None
     """decisions of uniform-random warm-up data (Table B.3: 4000)"""
+    warmup_reset: str = "random"
+    """start state of the warm-up trajectories: 'random' (uniform angle and velocity, the
+    data collection of §4.1.2) or 'swingup' (DMC's start, at rest); the agent always acts from
+    DMC's start"""
     warmup_updates: int | None = None
     """world-model-only updates before the actor-critic starts (Table B.3: 40000)"""
     buffer_size: int = 150_000
@@ -109,6 +114,8 @@ class Config:
     """discount per decision"""
     lmbda: float = 0.95
     """λ of the λ-returns"""
+    entropy_coef: float = 1e-3
+    """η of the actor's entropy bonus (keeps exploring while the sparse reward is unseen)"""
     target_tau: float = 0.01
     """Polyak rate of the target critic"""
     expl_noise: float = 0.3
@@ -158,9 +165,10 @@ class Run:
         spec = get_task(cfg.env)
         self.obs_key = obs_key_for(spec.pixels)
         seq = sequence_model_preset(cfg.env, cfg.preset)
-        make = lambda seed, steps: make_env(cfg.env, action_repeat=cfg.action_repeat,  # noqa
-                                            max_steps=steps, seed=seed)
+        make = lambda seed, steps, **kw: make_env(cfg.env, action_repeat=cfg.action_repeat,  # noqa
+                                                  max_steps=steps, seed=seed, **kw)
         self.env = make(cfg.seed, cfg.traj_len)
+        self.warmup_env = make(cfg.seed + 500, cfg.traj_len, reset_mode=cfg.warmup_reset)
         self.eval_len = standard_episode_steps(cfg.action_repeat)
         obs_shape = tuple(self.env.observation_spec[self.obs_key].shape)
         extra = {"conv_channels": cfg.conv_channels} if cfg.conv_channels else {}
@@ -201,7 +209,7 @@ class Run:
                                              device=cfg.device)
         self.ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
                                                horizon=cfg.horizon, gamma=cfg.gamma,
-                                               lmbda=cfg.lmbda)
+                                               lmbda=cfg.lmbda, entropy_coef=cfg.entropy_coef)
         from torchrl.objectives import SoftUpdate
 
         self.target_update = SoftUpdate(self.ac_loss, tau=cfg.target_tau)
@@ -235,6 +243,11 @@ class Run:
                              f"latent size d_z must match")
         self.agent.load_state_dict(keep, strict=False)
 
+    def sample(self):
+        """A ``[B, T]`` batch of replayed windows (the run is its own loader)."""
+        cfg = self.cfg
+        return sample_windows(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
+
     @property
     def env_steps(self) -> int:
         return self.counters["decisions"] * self.cfg.action_repeat
@@ -250,7 +263,7 @@ class Run:
     def update(self, train_agent: bool) -> dict:
         """Line 6 (model learning) and lines 7-10 (policy and critic learning in imagination)."""
         cfg = self.cfg
-        batch = sample_windows(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
+        batch = self.sample()
         logs = self.model_trainer.step(batch)
         if train_agent:
             starts = batch.get("posterior").reshape(-1)
@@ -346,8 +359,8 @@ def main(cfg: Config) -> dict:
 
     # Warm-up data: uniformly random trajectories (Table B.3: 4000 decisions).
     while run.counters["decisions"] < cfg.init_steps:
-        run.add_trajectory(run.env.rollout(cfg.traj_len, policy=random_policy,
-                                           break_when_any_done=False))
+        run.add_trajectory(run.warmup_env.rollout(cfg.traj_len, policy=random_policy,
+                                                  break_when_any_done=False))
         bar.update(cfg.traj_len * cfg.action_repeat)
     # Warm-up phase of the world model (no policy learning yet).
     while run.counters["updates"] < cfg.warmup_updates:
@@ -362,7 +375,7 @@ def main(cfg: Config) -> dict:
 
     collector = Collector(run.acting_env, run.explore_policy, frames_per_batch=cfg.traj_len,
                           total_frames=-1, reset_at_each_iter=True,
-                          exploration_type=_random_exploration())
+                          exploration_type=ExplorationType.RANDOM)
     collected = iter(collector)
     next_eval = (run.env_steps // cfg.eval_every + 1) * cfg.eval_every
     while run.env_steps < cfg.env_steps:  # line 12: until the task is learnt
@@ -383,12 +396,6 @@ def main(cfg: Config) -> dict:
     collector.shutdown()
     bar.close()
     return finish(run, logger, wall())
-
-
-def _random_exploration():
-    from torchrl.envs.utils import ExplorationType
-
-    return ExplorationType.RANDOM
 
 
 def _log(run: Run, logger, logs: dict, bar, wall) -> None:
@@ -421,8 +428,7 @@ def finish(run: Run, logger, wall_s: float) -> dict:
                                                                + 7),
                              episodes=max(5, cfg.eval_episodes), max_steps=run.eval_len,
                              deterministic=False)
-    loader = _ReplayLoader(run)
-    fisher = world_model_fisher(run.world_model, loader, run.obs_key, batches=4)
+    fisher = world_model_fisher(run.world_model, run, run.obs_key, batches=4)
     run.save(transfer_payload(run.world_model, fisher))
     summary = {
         "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
@@ -443,17 +449,9 @@ def finish(run: Run, logger, wall_s: float) -> dict:
                               "loss_value"], run.out / "world_model_curves.png",
                 title=f"{cfg.env} {cfg.method}: training", log_keys=("lambda_rec",))
     rollout_video(run.eval_env, run.policy, run.world_model, run.obs_key,
-                  run.out / "rollout.gif", max_steps=min(run.eval_len, 150))
+                  run.out / "rollout.gif", max_steps=min(run.eval_len, 150),
+                  reward_scale=cfg.action_repeat)
     return summary
-
-
-class _ReplayLoader:
-    def __init__(self, run: Run):
-        self.run = run
-
-    def sample(self):
-        cfg = self.run.cfg
-        return sample_windows(self.run.replay, cfg.batch_size, cfg.seq_len, cfg.device)
 
 
 if __name__ == "__main__":

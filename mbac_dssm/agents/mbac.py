@@ -57,11 +57,12 @@ def evaluate_policy(env: EnvBase, policy, *, episodes: int, max_steps: int,
 
 @torch.no_grad()
 def rollout_video(env: EnvBase, policy, world_model, obs_key: str, out: str | Path, *,
-                  max_steps: int, fps: int = 20) -> Path:
+                  max_steps: int, fps: int = 20, reward_scale: float = 1.0) -> Path:
     """A GIF of one deterministic episode: real frame | the model's reconstruction of ``z``.
 
     State tasks are drawn as a stick figure of the observed and reconstructed pendulum (or
-    pole) from their cos / sin entries.
+    pole) from their cos / sin entries. A green bar at the bottom shows the step's reward
+    divided by ``reward_scale`` (the largest reward of a decision, e.g. the action repeat).
     """
     import imageio
 
@@ -79,7 +80,7 @@ def rollout_video(env: EnvBase, policy, world_model, obs_key: str, out: str | Pa
     gap = np.full((real.shape[0], real.shape[1], 2, 3), 255, np.uint8)
     frames = np.concatenate([real, gap, fake], axis=2)
     frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
-    rewards = td["next", "reward"].squeeze(-1).numpy()
+    rewards = td["next", "reward"].squeeze(-1).numpy() / reward_scale
     frames = [_reward_bar(f, r) for f, r in zip(frames, rewards)]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -66,7 +66,7 @@ def make_actor(d_z: int, action_spec: Bounded, hidden: Sequence[int] = (128, 128
         TensorDictSequential(module, floor), in_keys=["loc", "scale"], out_keys=["action"],
         spec=action_spec, distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-        return_log_prob=False, default_interaction_type="random")
+        return_log_prob=True, log_prob_key="action_log_prob", default_interaction_type="random")
 
 
 def make_critic(d_z: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:

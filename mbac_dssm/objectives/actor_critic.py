@@ -33,6 +33,9 @@ class ImaginedActorCriticLoss(LossModule):
         imagined_env: e.g. :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv`.
         horizon: imagination steps H.
         gamma, lmbda: discount and λ of the returns.
+        entropy_coef: η of the actor's entropy bonus ``-η E[log π(u | z)]`` (as DreamerV2/V3);
+            it keeps the policy exploring while the (sparse) reward gives no gradient. Needs an
+            actor that writes ``action_log_prob``.
 
     Example:
         >>> loss = ImaginedActorCriticLoss(actor, critic, env, horizon=15)    # doctest: +SKIP
@@ -49,11 +52,13 @@ class ImaginedActorCriticLoss(LossModule):
                 imagination (the env, the actor, the critic) the latent is always ``"z"``.
             reward: the imagined reward (under ``"next"``).
             value: the critic's output.
+            log_prob: the actor's log-probability of its sampled action.
             done, terminated: flags of the imagined steps (never set).
         """
 
         state: NestedKey = "z"
         reward: NestedKey = "reward"
+        log_prob: NestedKey = "action_log_prob"
         value: NestedKey = "state_value"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -67,13 +72,15 @@ class ImaginedActorCriticLoss(LossModule):
     target_value_network_params: TensorDictParams
 
     def __init__(self, actor: TensorDictModule, critic: TensorDictModule, imagined_env: EnvBase,
-                 *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95):
+                 *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95,
+                 entropy_coef: float = 0.0):
         super().__init__()
         self.actor_network = actor
         self.convert_to_functional(critic, "value_network", create_target_params=True)
         self.imagined_env = imagined_env
         self.horizon = int(horizon)
         self.gamma, self.lmbda = float(gamma), float(lmbda)
+        self.entropy_coef = float(entropy_coef)
         self.make_value_estimator(ValueEstimators.TDLambda, gamma=self.gamma, lmbda=self.lmbda)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -115,6 +122,13 @@ class ImaginedActorCriticLoss(LossModule):
         discount[:, 0] = 1.0
         discount = discount.cumprod(dim=1)
         loss_actor = -(discount * lambda_return).mean()
+        log_prob = traj.get(self.tensor_keys.log_prob, None)
+        entropy = -log_prob.mean() if log_prob is not None else torch.tensor(float("nan"))
+        if self.entropy_coef:
+            if log_prob is None:
+                raise KeyError(f"entropy_coef > 0 needs {self.tensor_keys.log_prob!r} from the "
+                               f"actor (return_log_prob=True)")
+            loss_actor = loss_actor - self.entropy_coef * entropy
         value = self._values(traj.detach(), target=False)  # V(z_t) on imagined states
         loss_value = 0.5 * (discount * (value - lambda_return.detach()).pow(2)).mean()
         return TensorDict({
@@ -122,6 +136,7 @@ class ImaginedActorCriticLoss(LossModule):
             "imagined_reward": traj.get(("next", self.tensor_keys.reward)).mean().detach(),
             "lambda_return": lambda_return.mean().detach(),
             "state_value": value.mean().detach(),
+            "entropy": entropy.detach(),
             "action_scale": traj.get("scale").mean().detach() if "scale" in traj.keys()
             else torch.tensor(float("nan")),
         }, batch_size=[])
