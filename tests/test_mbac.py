@@ -156,3 +156,29 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
         assert (out / name).stat().st_size > 0
     # 3. the checkpoint carries what transfer needs
     assert {"psi_star", "fisher", "agent", "world_model_config"} <= set(after)
+
+
+def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import pixel_pendulum_mbac as mbac
+    import train_sequence_model as seq
+    from mbac_dssm.data import collect_dataset
+
+    data = tmp_path / "pend"
+    collect_dataset("pendulum-state", episodes=6, steps=40, out=data, progress=False)
+    seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "base"),
+                        updates=4, d_y=4, d_z=3, batch_size=4, seq_len=8, val_every=100,
+                        fisher_batches=1, progress=False, threads=1))
+    tiny = dict(init_steps=40, warmup_updates=2, traj_len=20, collect_every=2, eval_every=10_000,
+                eval_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8, d_y=4, d_z=3,
+                conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
+    donor = mbac.main(mbac.Config(env="pendulum-pixels", out=str(tmp_path / "donor"), **tiny))
+    assert donor["method"] == "scratch"
+    summary = mbac.main(mbac.Config(
+        env="pendulum-pixels-heavy", method="bu", init_from=str(tmp_path / "base" / "checkpoint.pt"),
+        agent_from=str(tmp_path / "donor" / "checkpoint.pt"), out=str(tmp_path / "bu"), **tiny))
+    assert summary["method"] == "bu" and summary["env"] == "pendulum-pixels-heavy"
+    ckpt = load_checkpoint(tmp_path / "bu" / "checkpoint.pt")
+    assert "curriculum" in ckpt["model_trainer"]
+    with pytest.raises(SystemExit, match="needs --init-from"):
+        mbac.main(mbac.Config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))

@@ -112,3 +112,22 @@ def test_pendulum_state_model_learns_the_hidden_velocity_in_two_minutes(tmp_path
                                   progress=False, ma_rate=0.95))
     assert summary["probe_r2"]["velocity"] > 0.5, summary
     assert summary["mse30"] < 0.5 * summary["mse30_naive"], summary
+
+
+def test_compare_transfer_runs_three_methods_on_one_dataset_and_reports(base_run, tmp_path):
+    import compare_transfer as compare
+
+    out, _ = base_run
+    cart = tmp_path / "cart"
+    collect_dataset("cartpole-state", episodes=4, steps=40, out=cart, progress=False)
+    summary = compare.main(compare.Config(base=str(out / "checkpoint.pt"), env="cartpole-state",
+                                          seeds=1, updates=6, val_every=2, data=str(cart),
+                                          out=str(tmp_path / "cmp"), threads=1, progress=False))
+    assert set(summary["methods"]) == {"scratch", "pt", "bu"}
+    for method, row in summary["methods"].items():
+        assert len(row["initial_phase_ended_at"]) == 1 and row["updates"] == 6
+        runs_cfg = load_checkpoint(tmp_path / "cmp" / f"{method}-s0" / "checkpoint.pt")["config"]
+        assert runs_cfg["data"] == str(cart) and runs_cfg["d_z"] == 3  # same data, base's d_z
+    assert summary["methods"]["scratch"]["updates_to_scratch_final_mse30"][0] is not None
+    assert (tmp_path / "cmp" / "curves.png").stat().st_size > 10_000
+    assert "| bu |" in (tmp_path / "cmp" / "compare.md").read_text()

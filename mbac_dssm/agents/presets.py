@@ -35,7 +35,7 @@ SEQUENCE_MODEL_PRESETS: dict[tuple[str, str], dict] = {
                                     steps=100),
     ("pendulum-pixels", "full"): dict(_PIXELS, zeta_rec=3.0, batch_size=128, seq_len=40,
                                       episodes=1000, steps=100, conv_channels=(32, 64, 128)),
-    ("pendulum-pixels", "cpu"): dict(_PIXELS, zeta_rec=30.0, batch_size=16, seq_len=32,
+    ("pendulum-pixels", "cpu"): dict(_PIXELS, zeta_rec=10.0, batch_size=16, seq_len=32,
                                      episodes=400, steps=100, conv_channels=(16, 32, 64)),
 }
 SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "full")] = SEQUENCE_MODEL_PRESETS[
@@ -64,20 +64,24 @@ def sequence_model_preset(env: str, preset: str) -> dict:
 
 
 # -- model-based actor-critic (Table B.3) --------------------------------------------------------
+# Warm-up data: §5.2 says 50 random trajectories of 200 steps (10,000 decisions), Table B.3 says
+# 4,000 steps; we take §5.2's figure. The swing-up reward is sparse (1 within 8° of upright): in
+# random data about 0.3 % of the decisions are rewarded, and with 4,000 decisions the reward
+# model saw 3 of them (runs/old-mbac-state-a).
 _MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, seq_len=32,
-                  traj_len=200, collect_every=200, init_steps=4000, warmup_updates=40_000,
+                  traj_len=200, collect_every=200, init_steps=10_000, warmup_updates=40_000,
                   env_steps=500_000, eval_every=20_000)
 MBAC_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "full"): _MBAC_FULL,
     ("pendulum-pixels", "cpu"): dict(d_y=16, d_z=6, conv_channels=(16, 32, 64), batch_size=16,
                                      seq_len=32, traj_len=100, collect_every=100,
-                                     init_steps=2000, warmup_updates=1500, env_steps=40_000,
+                                     init_steps=10_000, warmup_updates=1500, env_steps=60_000,
                                      eval_every=8000, imagine_starts=256),
     ("pendulum-state", "full"): dict(d_y=8, d_z=4, batch_size=128, seq_len=32, traj_len=200,
-                                     collect_every=200, init_steps=4000, warmup_updates=10_000,
+                                     collect_every=200, init_steps=10_000, warmup_updates=10_000,
                                      env_steps=100_000, eval_every=10_000),
     ("pendulum-state", "cpu"): dict(d_y=8, d_z=4, batch_size=64, seq_len=32, traj_len=200,
-                                    collect_every=100, init_steps=4000, warmup_updates=3000,
+                                    collect_every=100, init_steps=10_000, warmup_updates=3000,
                                     env_steps=100_000, eval_every=10_000, imagine_starts=256),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
