@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+import mbac_dssm  # noqa: F401,I001 -- first: sets MUJOCO_GL=egl before anything loads MuJoCo
 import torch
 from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
@@ -73,7 +74,8 @@ class Config:
     env_steps: int | None = None
     """env steps (control steps; decisions x action repeat) to train for (preset)"""
     minutes: float | None = None
-    """stop collecting after this many minutes (then evaluate and write the summary)"""
+    """stop collecting after this many minutes, then evaluate and write the summary (preset:
+    20 for cpu pixels, so that the main job ends within ~25 minutes on two cores)"""
     action_repeat: int = 4
     """control steps per decision"""
     traj_len: int | None = None
@@ -114,6 +116,8 @@ class Config:
     """discount per decision"""
     lmbda: float = 0.95
     """λ of the λ-returns"""
+    reward_balance: bool = True
+    """weigh rewarded and unrewarded steps equally in the reward model's loss (sparse reward)"""
     entropy_coef: float = 1e-3
     """η of the actor's entropy bonus (keeps exploring while the sparse reward is unseen)"""
     target_tau: float = 0.01
@@ -188,7 +192,7 @@ class Run:
         self.model_loss = DVBFLoss(self.world_model, self.rewo)
         if spec.pixels:
             self.model_loss.set_keys(observation="pixels")
-        self.reward_loss = RewardModelLoss(self.agent.reward_model)
+        self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
         curriculum = None
         if cfg.method == "bu":
             if "fisher" not in self.base:

@@ -182,3 +182,17 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     assert "curriculum" in ckpt["model_trainer"]
     with pytest.raises(SystemExit, match="needs --init-from"):
         mbac.main(mbac.Config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
+
+
+def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
+    from mbac_dssm.objectives.reward import RewardModelLoss
+
+    reward = TensorDictModule(_Const(0.0), in_keys=["z", "action"], out_keys=["reward"])
+    r = torch.zeros(2, 50, 1)
+    r[0, 3] = 4.0  # one rewarded step in a hundred
+    batch = TensorDict({("posterior", "z"): torch.randn(2, 50, 4), "action": torch.rand(2, 50, 1),
+                        ("next", "reward"): r}, batch_size=[2, 50])
+    plain = RewardModelLoss(reward)(batch)["loss_reward"]
+    balanced = RewardModelLoss(reward, balance=True)(batch)["loss_reward"]
+    assert plain.item() == pytest.approx(0.5 * 16 / 100)
+    assert balanced.item() == pytest.approx(0.25 * 16)  # the rewarded step's error counts as half

@@ -76,7 +76,7 @@ MBAC_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "cpu"): dict(d_y=16, d_z=6, conv_channels=(16, 32, 64), batch_size=16,
                                      seq_len=32, traj_len=100, collect_every=100,
                                      init_steps=10_000, warmup_updates=1500, env_steps=60_000,
-                                     eval_every=8000, imagine_starts=256),
+                                     eval_every=8000, imagine_starts=256, minutes=20.0),
     ("pendulum-state", "full"): dict(d_y=8, d_z=4, batch_size=128, seq_len=32, traj_len=200,
                                      collect_every=200, init_steps=10_000, warmup_updates=10_000,
                                      env_steps=100_000, eval_every=10_000),

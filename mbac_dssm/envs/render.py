@@ -35,8 +35,13 @@ class FastRenderer:
             self._renderer = mujoco.Renderer(model, size, size)
         except Exception as error:  # noqa: BLE001 -- GL errors come in many types
             backend = os.environ.get("MUJOCO_GL", "<unset>")
-            raise RuntimeError(f"could not start MuJoCo offscreen rendering with "
-                               f"MUJOCO_GL={backend!r}: {error}. {_GL_HINT}") from error
+            context = getattr(mujoco, "GLContext", None)
+            used = f"{context.__module__}" if context is not None else "unknown"
+            raise RuntimeError(
+                f"could not start MuJoCo offscreen rendering (MUJOCO_GL={backend!r}, MuJoCo's GL "
+                f"context comes from {used}): {error}. MuJoCo picks its backend when it is first "
+                f"imported, so set MUJOCO_GL in the environment or import mbac_dssm before "
+                f"torchrl / dm_control / mujoco. {_GL_HINT}") from error
         flags = self._renderer.scene.flags
         for flag in ("mjRND_SHADOW", "mjRND_REFLECTION", "mjRND_SKYBOX"):
             flags[getattr(mujoco.mjtRndFlag, flag)] = 0

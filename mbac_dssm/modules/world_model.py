@@ -276,8 +276,8 @@ class MultiLevelDVBF(nn.Module):
         ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate);
         ``return_latents=True`` returns ``(terms, z)`` with the posterior draws ``z``.
         """
-        out = self.filter(x, action, sample_latents=sample_latents)
-        target = self.preprocess(x)
+        target = self.preprocess(x)  # once: filter's own preprocess is then a no-op
+        out = self.filter(target, action, sample_latents=sample_latents)
         y_hat_loc, y_hat_scale = self.y_decoder(out.z)
         y_hat = sample(y_hat_loc, y_hat_scale) if sample_latents else y_hat_loc
         x_loc = self.x_decoder(y_hat)

@@ -16,8 +16,15 @@ class RewardModelLoss(LossModule):
     :class:`~mbac_dssm.objectives.DVBFLoss`; they are detached, so the reward model learns on top
     of the latent space without reshaping it (the ELBO and its constraints alone train ψ).
 
+    With ``balance=True`` the rewarded steps (``r > 0``) and the others weigh half of the loss
+    each whenever a batch holds both, like the skewed reward-prediction sampling of UNREAL
+    (Jaderberg et al., 2017). DMC's swing-up reward is sparse (1 within 8° of upright): in random
+    data ~0.3 % of the decisions earn any, and a plain mean-squared error lets the model predict
+    ~0 everywhere.
+
     Args:
         reward_model: ``TensorDictModule`` in ``["z", "action"]`` out ``["reward"]``.
+        balance: balance rewarded and unrewarded steps in the loss.
     """
 
     @dataclass
@@ -35,9 +42,10 @@ class RewardModelLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, reward_model: TensorDictModule):
+    def __init__(self, reward_model: TensorDictModule, *, balance: bool = False):
         super().__init__()
         self.reward_model = reward_model
+        self.balance = balance
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -47,6 +55,12 @@ class RewardModelLoss(LossModule):
         u = tensordict.get(self.tensor_keys.action)
         inputs = TensorDict(z=z, action=u, batch_size=z.shape[:-1])
         pred = self.reward_model(inputs).get("reward")
-        err = pred - tensordict.get(self.tensor_keys.reward)
-        return TensorDict({"loss_reward": 0.5 * err.pow(2).mean(),
-                           "reward_mse": err.pow(2).mean().detach()}, batch_size=[])
+        target = tensordict.get(self.tensor_keys.reward)
+        sq = (pred - target).pow(2)
+        positive = target > 0
+        if self.balance and positive.any() and not positive.all():
+            loss = 0.25 * (sq[positive].mean() + sq[~positive].mean())
+        else:
+            loss = 0.5 * sq.mean()
+        return TensorDict({"loss_reward": loss, "reward_mse": sq.mean().detach(),
+                           "rewarded_share": positive.float().mean()}, batch_size=[])
