@@ -68,11 +68,16 @@ def make_data(batch: int, seq_len: int, seed: int = 0) -> tuple[torch.Tensor, to
 
 
 # -- ours ---------------------------------------------------------------------------------------
-def make_ours(frames: torch.Tensor, actions: torch.Tensor, d_y: int, d_z: int
+def make_ours(frames: torch.Tensor, actions: torch.Tensor, d_y: int, d_z: int,
+              precision: str = "float32"
               ) -> tuple[nn.Module, Callable[[], torch.Tensor], Callable[[], None]]:
-    """The DVBF loss module, a closure giving the summed loss and the post-step hook (REWO)."""
+    """The DVBF loss module, a closure giving the summed loss and the post-step hook (REWO).
+
+    ``precision="bfloat16"`` runs our frame convolutions under bfloat16 autocast
+    (``WorldModelConfig.conv_precision``); the filter and the loss stay float32.
+    """
     config = WorldModelConfig(obs_shape=IMAGE_SHAPE, action_dim=ACTION_DIM, d_y=d_y, d_z=d_z,
-                              obs_scale=1 / math.sqrt(2 * math.pi))
+                              obs_scale=1 / math.sqrt(2 * math.pi), conv_precision=precision)
     loss_module = DVBFLoss(MultiLevelDVBF(config), REWO(zeta_rec=3.0, lambda_init=100.0))
     loss_module.rewo.update(-1e9)  # below ζ_rec: enter the main phase (λ_rec · rec + KL_z + KL_y)
     assert not loss_module.rewo.initial_phase
@@ -138,9 +143,12 @@ def make_dreamer_world_model() -> WorldModelWrapper:
     return WorldModelWrapper(transition_model, reward_model)
 
 
-def make_dreamer(frames: torch.Tensor, actions: torch.Tensor
+def make_dreamer(frames: torch.Tensor, actions: torch.Tensor, precision: str = "float32"
                  ) -> tuple[nn.Module, Callable[[], torch.Tensor], Callable[[], None]]:
     """``DreamerModelLoss`` over a replay-buffer-like batch, and a closure giving the summed loss.
+
+    ``precision="bfloat16"`` runs its whole forward under bfloat16 autocast (the way TorchRL's
+    Dreamer example enables mixed precision), so both models get the same help.
 
     Like the example's replay buffer, the batch holds float frames in [0, 1] and, per step, the
     ``state``/``belief`` the collecting actor carried (zeros here; the rollout reads only the
@@ -159,8 +167,9 @@ def make_dreamer(frames: torch.Tensor, actions: torch.Tensor
     loss_module = DreamerModelLoss(make_dreamer_world_model())
 
     def loss() -> torch.Tensor:
-        out, _ = loss_module(batch)
-        return sum(v.sum() for k, v in out.items() if k.startswith("loss_"))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bfloat16"):
+            out, _ = loss_module(batch)
+        return sum(v.float().sum() for k, v in out.items() if k.startswith("loss_"))
 
     return loss_module, loss, lambda: None
 
@@ -195,6 +204,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, help="torch threads (default: torch's, all cores)")
     parser.add_argument("--d-y", type=int, default=32, help="our auxiliary observation size")
     parser.add_argument("--d-z", type=int, default=8, help="our latent state size")
+    parser.add_argument("--precision", choices=("float32", "bfloat16", "both"), default="both",
+                        help="float32, bfloat16 autocast for both models, or both in turn")
     parser.add_argument("--json", help="also write the figures to this JSON file")
     args = parser.parse_args()
     if args.seq_len < 3:
@@ -209,20 +220,27 @@ def main() -> None:
           f"{args.iters} timed + {args.warmup} warm-up iterations, "
           f"{torch.get_num_threads()} torch threads, CPU")
 
-    results = {}
-    for name, make in (("ours", lambda: make_ours(frames, actions, args.d_y, args.d_z)),
-                       ("dreamer", lambda: make_dreamer(frames, actions))):
-        module, loss, after_step = make()
-        params = sum(p.numel() for p in module.parameters())
-        seconds = time_training(module, loss, after_step, args.iters, args.warmup)
-        results[name] = {"ms_per_iter": 1e3 * seconds, "frames_per_s": frames_per_iter / seconds,
-                         "params": params}
-        label = ("ours (MultiLevelDVBF + DVBFLoss)" if name == "ours"
-                 else "TorchRL Dreamer (RSSM + DreamerModelLoss)")
-        print(f"{label:42s} {1e3 * seconds:9.1f} ms/iteration {frames_per_iter / seconds:9.0f} "
-              f"frames/s  ({params / 1e6:.2f} M parameters)")
-    ratio = results["ours"]["frames_per_s"] / results["dreamer"]["frames_per_s"]
-    print(f"ratio ours/dreamer: {ratio:.2f}x (>1 means ours is faster)")
+    precisions = ("float32", "bfloat16") if args.precision == "both" else (args.precision,)
+    results, ratios = {}, {}
+    for precision in precisions:
+        for name, make in (("ours", lambda: make_ours(frames, actions, args.d_y, args.d_z,
+                                                      precision)),
+                           ("dreamer", lambda: make_dreamer(frames, actions, precision))):
+            torch.manual_seed(0)
+            module, loss, after_step = make()
+            params = sum(p.numel() for p in module.parameters())
+            seconds = time_training(module, loss, after_step, args.iters, args.warmup)
+            results[f"{name}_{precision}"] = {"ms_per_iter": 1e3 * seconds,
+                                              "frames_per_s": frames_per_iter / seconds,
+                                              "params": params}
+            label = ("ours (MultiLevelDVBF + DVBFLoss)" if name == "ours"
+                     else "TorchRL Dreamer (RSSM + DreamerModelLoss)")
+            print(f"{label:42s} {precision:8s} {1e3 * seconds:9.1f} ms/iteration "
+                  f"{frames_per_iter / seconds:9.0f} frames/s  ({params / 1e6:.2f} M parameters)")
+        ratios[precision] = (results[f"ours_{precision}"]["frames_per_s"]
+                             / results[f"dreamer_{precision}"]["frames_per_s"])
+        print(f"ratio ours/dreamer, both {precision}: {ratios[precision]:.2f}x "
+              f"(>1 means ours is faster)")
 
     if args.json:
         with open(args.json, "w") as f:
@@ -230,7 +248,7 @@ def main() -> None:
                        "iters": args.iters, "warmup": args.warmup,
                        "threads": torch.get_num_threads(), "d_y": args.d_y, "d_z": args.d_z,
                        "device": "cpu", "cpu_count": os.cpu_count(), "torch": torch.__version__,
-                       "results": results, "ratio_ours_over_dreamer": ratio}, f, indent=2)
+                       "results": results, "ratio_ours_over_dreamer": ratios}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -102,3 +102,21 @@ def test_dvbf_loss_weights_terms_by_rewo_phase_and_honours_set_keys():
         loss.set_keys(pixels="pixels")
     assert "rewo.rec.value" in loss.state_dict()
     assert DVBFLoss(small((3, 32, 32)), REWO(1.0)).tensor_keys.observation == "pixels"
+
+
+def test_bfloat16_conv_precision_matches_float32_closely_and_keeps_float32_outputs():
+    torch.manual_seed(0)
+    config = WorldModelConfig(obs_shape=(3, 32, 32), d_y=6, d_z=3, conv_channels=(8, 16, 32))
+    exact = MultiLevelDVBF(config)
+    fast = MultiLevelDVBF(WorldModelConfig(**{**config.as_dict(), "conv_precision": "bfloat16"}))
+    fast.load_state_dict(exact.state_dict())
+    x = torch.randint(0, 256, (2, 5, 3, 32, 32), dtype=torch.uint8)
+    y_exact, _ = exact.encode(x)
+    y_fast, _ = fast.encode(x)
+    assert y_fast.dtype == torch.float32 and fast.x_decoder(y_fast).dtype == torch.float32
+    # bfloat16 keeps 8 mantissa bits: agreement to ~1 % of the activations' scale
+    assert (y_fast - y_exact).abs().max() < 0.02 * y_exact.abs().max() + 1e-3
+    frame_exact, frame_fast = exact.x_decoder(y_exact), fast.x_decoder(y_exact)
+    assert (frame_fast - frame_exact).abs().max() < 0.02 * frame_exact.abs().max() + 1e-3
+    with pytest.raises(ValueError, match="float32"):
+        MultiLevelDVBF(WorldModelConfig(**{**config.as_dict(), "conv_precision": "half"}))

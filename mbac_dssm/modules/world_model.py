@@ -52,6 +52,9 @@ class WorldModelConfig:
     """y-encoder and x-decoder widths for vector observations"""
     conv_channels: tuple[int, ...] = (32, 64, 128)
     """y-encoder conv channels for frames (the x-decoder mirrors them)"""
+    conv_precision: str = "float32"
+    """precision of the frame convolutions: ``"float32"`` or ``"bfloat16"`` (autocast; weights,
+    the filter and every loss term stay float32)"""
     z_hidden: tuple[int, ...] = (256, 256)
     """z-encoder q_meas(z|y) widths"""
     y_dec_hidden: tuple[int, ...] = (256, 256)
@@ -126,8 +129,10 @@ class MultiLevelDVBF(nn.Module):
         if c.k_init < 1:
             raise ValueError(f"k_init must be >= 1, got {c.k_init}")
         if c.pixels:
-            self.y_encoder = ConvEncoder(c.obs_shape[-1], c.d_y, c.conv_channels, c.min_scale)
-            self.x_decoder = ConvDecoder(c.obs_shape[-1], c.d_y, c.conv_channels)
+            self.y_encoder = ConvEncoder(c.obs_shape[-1], c.d_y, c.conv_channels, c.min_scale,
+                                         precision=c.conv_precision)
+            self.x_decoder = ConvDecoder(c.obs_shape[-1], c.d_y, c.conv_channels,
+                                         precision=c.conv_precision)
         else:
             (d_x,) = c.obs_shape
             self.y_encoder = GaussianMLP(d_x, c.d_y, c.vector_hidden, tanh_loc=True,
