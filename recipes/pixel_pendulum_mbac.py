@@ -102,6 +102,9 @@ class Config:
     """latent state size (§5.2: 8)"""
     conv_channels: tuple[int, ...] | None = None
     """pixel encoder channels"""
+    conv_precision: str = "float32"
+    """precision of the frame convolutions: float32, or bfloat16 (autocast; ~1.25x faster
+    updates on CPUs with AVX-512 BF16, weights and losses stay float32)"""
     lr_model: float = 5e-4
     """sequence-model (and reward-model) Adam learning rate (Table B.3)"""
     lr_actor: float = 1e-4
@@ -176,6 +179,7 @@ class Run:
         self.eval_len = standard_episode_steps(cfg.action_repeat)
         obs_shape = tuple(self.env.observation_spec[self.obs_key].shape)
         extra = {"conv_channels": cfg.conv_channels} if cfg.conv_channels else {}
+        extra["conv_precision"] = cfg.conv_precision
         self.world_model = MultiLevelDVBF(WorldModelConfig(
             obs_shape=obs_shape, action_dim=1, d_y=cfg.d_y, d_z=cfg.d_z,
             obs_scale=seq["obs_scale"], **extra)).to(cfg.device)

@@ -85,6 +85,9 @@ class Config:
     """observations read by the initial network"""
     conv_channels: tuple[int, ...] | None = None
     """conv channels of the pixel encoder (preset; Table B.2: 32 64 128)"""
+    conv_precision: str = "float32"
+    """precision of the frame convolutions: float32, or bfloat16 (autocast; ~1.25x faster
+    updates on CPUs with AVX-512 BF16, weights and losses stay float32)"""
     obs_scale: float | None = None
     """σ_x of the Gaussian likelihood p(x|y) (preset)"""
     zeta_rec: float | None = None
@@ -153,6 +156,7 @@ def build_world_model(cfg: Config, dataset: SequenceDataset) -> MultiLevelDVBF:
     obs_shape = tuple(dataset.meta["keys"][dataset.obs_key]["shape"])
     action_dim = dataset.meta["keys"]["action"]["shape"][0]
     extra = {"conv_channels": cfg.conv_channels} if cfg.conv_channels else {}
+    extra["conv_precision"] = cfg.conv_precision
     wm_cfg = WorldModelConfig(obs_shape=obs_shape, action_dim=action_dim, d_y=cfg.d_y,
                               d_z=cfg.d_z, k_init=cfg.k_init, obs_scale=cfg.obs_scale, **extra)
     return MultiLevelDVBF(wm_cfg).to(cfg.device)
