@@ -3,7 +3,9 @@
 One iteration is one training step on a ``[B, T]`` batch of 64x64 RGB frames: forward through the
 loss module, backward, ``Adam(lr=3e-4).step()``. Throughput is ``B * T`` frames per iteration
 over the wall-clock time of ``--iters`` iterations (after ``--warmup`` untimed ones), on the CPU,
-with the same torch threads for both models.
+with the same torch threads for both models. Each model's GFLOP per iteration (forward and
+backward, counted once by ``torch.utils.flop_counter``) is printed beside its time, so the ratio can
+be read as work per frame times speed per FLOP.
 
 * **ours**: :class:`mbac_dssm.modules.MultiLevelDVBF` (``d_y``/``d_z`` from the command line,
   thesis sizes otherwise, ``σ_x = 1/sqrt(2π)``) trained through
@@ -194,6 +196,15 @@ def time_training(module: nn.Module, loss: Callable[[], torch.Tensor],
     return (time.perf_counter() - start) / iters
 
 
+def count_gflop(loss: Callable[[], torch.Tensor]) -> float:
+    """GFLOP of one forward + backward (torch's FLOP counter: matmuls and convolutions)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        loss().backward()
+    return counter.get_total_flops() / 1e9
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -229,18 +240,23 @@ def main() -> None:
             torch.manual_seed(0)
             module, loss, after_step = make()
             params = sum(p.numel() for p in module.parameters())
+            gflop = count_gflop(loss)
             seconds = time_training(module, loss, after_step, args.iters, args.warmup)
             results[f"{name}_{precision}"] = {"ms_per_iter": 1e3 * seconds,
                                               "frames_per_s": frames_per_iter / seconds,
-                                              "params": params}
+                                              "params": params, "gflop_per_iter": gflop,
+                                              "gflop_per_s": gflop / seconds}
             label = ("ours (MultiLevelDVBF + DVBFLoss)" if name == "ours"
                      else "TorchRL Dreamer (RSSM + DreamerModelLoss)")
             print(f"{label:42s} {precision:8s} {1e3 * seconds:9.1f} ms/iteration "
-                  f"{frames_per_iter / seconds:9.0f} frames/s  ({params / 1e6:.2f} M parameters)")
+                  f"{frames_per_iter / seconds:9.0f} frames/s  {gflop:6.1f} GFLOP/iteration "
+                  f"({gflop / seconds:5.1f} GFLOP/s, {params / 1e6:.2f} M parameters)")
         ratios[precision] = (results[f"ours_{precision}"]["frames_per_s"]
                              / results[f"dreamer_{precision}"]["frames_per_s"])
+        work = (results[f"ours_{precision}"]["gflop_per_iter"]
+                / results[f"dreamer_{precision}"]["gflop_per_iter"])
         print(f"ratio ours/dreamer, both {precision}: {ratios[precision]:.2f}x "
-              f"(>1 means ours is faster)")
+              f"(>1 means ours is faster); ours does {work:.2f}x Dreamer's FLOPs per frame")
 
     if args.json:
         with open(args.json, "w") as f:
