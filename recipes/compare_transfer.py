@@ -55,6 +55,8 @@ class Config:
     """sequence-model preset (default: follows the device)"""
     threads: int | None = None
     """CPU threads"""
+    conv_precision: str = "float32"
+    """frame convolutions of pixel models: float32 or bfloat16 (see train_sequence_model.py)"""
     progress: bool = True
     """tqdm bars"""
 
@@ -77,7 +79,7 @@ def run_all(cfg: Config) -> dict[str, list[dict]]:
                     init_from=None if method == "scratch" else cfg.base,
                     d_y=wm_cfg["d_y"], d_z=wm_cfg["d_z"], k_init=wm_cfg["k_init"],
                     val_every=val_every, preset=cfg.preset, threads=cfg.threads,
-                    progress=cfg.progress))
+                    conv_precision=cfg.conv_precision, progress=cfg.progress))
             history = json.loads((run_dir / "history.json").read_text())
             results[method].append({"summary": summary, "val": [r for r in history
                                                                   if "val_mse30" in r]})

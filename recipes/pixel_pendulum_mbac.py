@@ -121,6 +121,9 @@ class Config:
     """λ of the λ-returns"""
     reward_balance: bool = True
     """weigh rewarded and unrewarded steps equally in the reward model's loss (sparse reward)"""
+    reward_bound: bool = True
+    """squash the reward model into the env's range, [0, action repeat] per decision (DMC
+    rewards are in [0, 1] per control step); off: an unbounded regression"""
     entropy_coef: float = 1e-3
     """η of the actor's entropy bonus (keeps exploring while the sparse reward is unseen)"""
     target_tau: float = 0.01
@@ -141,6 +144,9 @@ class Config:
     """env steps between evaluations"""
     eval_episodes: int = 3
     """episodes per evaluation (deterministic policy)"""
+    final_episodes: int = 10
+    """episodes of the final evaluation, for the agent and for the random policy (DMC's
+    swing-up starts at a uniformly random angle, so a few episodes are noisy)"""
     checkpoint_every: int = 1000
     """updates between checkpoints"""
     logger: str = "csv"
@@ -183,7 +189,9 @@ class Run:
         self.world_model = MultiLevelDVBF(WorldModelConfig(
             obs_shape=obs_shape, action_dim=1, d_y=cfg.d_y, d_z=cfg.d_z,
             obs_scale=seq["obs_scale"], **extra)).to(cfg.device)
-        self.agent = LatentAgent(cfg.d_z, self.env.action_spec).to(cfg.device)
+        reward_range = (0.0, float(cfg.action_repeat)) if cfg.reward_bound else None
+        self.agent = LatentAgent(cfg.d_z, self.env.action_spec,
+                                 reward_range=reward_range).to(cfg.device)
         self.base = load_checkpoint(cfg.init_from) if cfg.init_from else None
         if self.base is not None:
             check_transferable(WorldModelConfig.from_dict(self.base["world_model_config"]),
@@ -291,11 +299,12 @@ class Run:
         self.counters["updates"] += 1
         return logs
 
-    def evaluate(self) -> dict:
+    def evaluate(self, episodes: int | None = None) -> dict:
         cfg = self.cfg
-        short = evaluate_policy(self.eval_env, self.policy, episodes=cfg.eval_episodes,
+        episodes = episodes or cfg.eval_episodes
+        short = evaluate_policy(self.eval_env, self.policy, episodes=episodes,
                                 max_steps=cfg.traj_len)
-        standard = evaluate_policy(self.eval_env, self.policy, episodes=cfg.eval_episodes,
+        standard = evaluate_policy(self.eval_env, self.policy, episodes=episodes,
                                    max_steps=self.eval_len)
         row = {"env_steps": self.env_steps, "updates": self.counters["updates"],
                "return_train_len": short["mean"], "return_standard": standard["mean"],
@@ -337,6 +346,7 @@ def main(cfg: Config) -> dict:
         ckpt = load_checkpoint(Path(cfg.resume) / "checkpoint.pt")
         saved = dict(ckpt["config"])
         saved["conv_channels"] = tuple(saved["conv_channels"]) if saved["conv_channels"] else None
+        saved.setdefault("reward_bound", False)  # runs saved before the flag: unbounded model
         overrides = {k: getattr(cfg, k) for k in ("env_steps", "minutes")
                      if getattr(cfg, k) is not None}
         cfg = Config(**{**saved, **overrides, "resume": cfg.resume, "out": cfg.resume,
@@ -431,10 +441,10 @@ def finish(run: Run, logger, wall_s: float) -> dict:
     """Final evaluation against a random policy, ψ* and F for later transfer, pictures."""
     cfg = run.cfg
     run.counters["wall_s"] = wall_s
-    final = run.evaluate()
+    final = run.evaluate(cfg.final_episodes)
     random = evaluate_policy(run.eval_env, UniformRandomPolicy(run.env.action_spec, seed=cfg.seed
                                                                + 7),
-                             episodes=max(5, cfg.eval_episodes), max_steps=run.eval_len,
+                             episodes=cfg.final_episodes, max_steps=run.eval_len,
                              deterministic=False)
     fisher = world_model_fisher(run.world_model, run, run.obs_key, batches=4)
     run.save(transfer_payload(run.world_model, fisher))

@@ -48,6 +48,24 @@ def test_fisher_with_sampled_latents_is_positive_and_finite():
     assert all(torch.isfinite(f).all() and (f >= 0).all() for f in fisher.values())
 
 
+def test_fisher_of_a_pixel_model_matches_per_sequence_gradients():
+    """The conv encoder/decoder run channels-last, which functorch's vmap cannot clone."""
+    torch.manual_seed(0)
+    wm = tiny_world_model(obs_shape=(3, 16, 16), conv_channels=(4, 4)).float()
+    x, u = torch.rand(3, 5, 3, 16, 16), torch.rand(3, 5, 1)
+    names = [n for n, _ in wm.psi_named_parameters()]
+    fisher = diagonal_fisher(wm, deterministic_nelbo, [(x, u)], names)
+    params = dict(wm.named_parameters())
+    brute = {n: torch.zeros_like(params[n]) for n in names}
+    for i in range(3):
+        wm.zero_grad()
+        deterministic_nelbo(wm, x[i:i + 1], u[i:i + 1]).backward()
+        for n in names:
+            brute[n] += params[n].grad.pow(2) / 3
+    for n in names:
+        torch.testing.assert_close(fisher[n], brute[n], rtol=1e-3, atol=1e-6)
+
+
 def test_curriculum_term_is_the_fisher_weighted_squared_distance():
     net = nn.Linear(3, 2)
     star = {n: p.detach().clone() for n, p in net.named_parameters()}

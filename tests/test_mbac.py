@@ -107,8 +107,8 @@ def _mbac_args(out, env_steps):
             "pendulum-pixels", "--out", str(out), "--env-steps", str(env_steps),
             "--init-steps", "40", "--warmup-updates", "4", "--traj-len", "20",
             "--collect-every", "3", "--eval-every", "160", "--eval-episodes", "1",
-            "--checkpoint-every", "2", "--batch-size", "4", "--seq-len", "8",
-            "--d-y", "4", "--d-z", "3", "--conv-channels", "8", "8", "8", "--threads", "1",
+            "--final-episodes", "2", "--checkpoint-every", "2", "--batch-size", "4",
+            "--seq-len", "8", "--d-y", "4", "--d-z", "3", "--conv-channels", "8", "8", "8", "--threads", "1",
             "--no-progress"]
 
 
@@ -170,8 +170,8 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
                         updates=4, d_y=4, d_z=3, batch_size=4, seq_len=8, val_every=100,
                         fisher_batches=1, progress=False, threads=1))
     tiny = dict(init_steps=40, warmup_updates=2, traj_len=20, collect_every=2, eval_every=10_000,
-                eval_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8, d_y=4, d_z=3,
-                conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
+                eval_episodes=1, final_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8,
+                d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
     donor = mbac.main(mbac.Config(env="pendulum-pixels", out=str(tmp_path / "donor"), **tiny))
     assert donor["method"] == "scratch"
     summary = mbac.main(mbac.Config(
@@ -196,3 +196,27 @@ def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
     balanced = RewardModelLoss(reward, balance=True)(batch)["loss_reward"]
     assert plain.item() == pytest.approx(0.5 * 16 / 100)
     assert balanced.item() == pytest.approx(0.25 * 16)  # the rewarded step's error counts as half
+
+
+def test_bounded_reward_model_stays_in_range_and_fits_rewards_inside_it():
+    from mbac_dssm.objectives.reward import RewardModelLoss
+
+    torch.manual_seed(0)
+    reward = make_reward_module(2, 1, (32, 32), reward_range=(0.0, 4.0))
+    far = reward(TensorDict(z=1e3 * torch.randn(256, 2), action=torch.rand(256, 1),
+                            batch_size=[256]))["reward"]
+    assert far.min() >= 0.0 and far.max() <= 4.0  # no extrapolation outside the range
+    z = torch.randn(8, 32, 2)
+    target = 4.0 * (z[..., :1] > 1.0).float()  # sparse: ~16 % of the steps earn 4
+    batch = TensorDict({("posterior", "z"): z, "action": torch.zeros(8, 32, 1),
+                        ("next", "reward"): target}, batch_size=[8, 32])
+    loss = RewardModelLoss(reward, balance=True)
+    opt = torch.optim.Adam(reward.parameters(), lr=3e-3)
+    first = loss(batch)["reward_mse"].item()
+    for _ in range(300):
+        opt.zero_grad()
+        loss(batch)["loss_reward"].backward()
+        opt.step()
+    assert loss(batch)["reward_mse"].item() < 0.05 * first
+    with pytest.raises(ValueError, match="high > low"):
+        make_reward_module(2, 1, reward_range=(1.0, 1.0))

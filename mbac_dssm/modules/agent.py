@@ -21,21 +21,44 @@ from mbac_dssm.modules.networks import mlp
 
 
 class RewardModel(nn.Module):
-    """``r(z, u)``: an MLP (Table B.3: 256-256, ReLU) over the latent state and the action."""
+    """``r(z, u)``: an MLP (Table B.3: 256-256, ReLU) over the latent state and the action.
 
-    def __init__(self, d_z: int, d_u: int, hidden: Sequence[int] = (256, 256)):
+    With ``reward_range=(low, high)`` the output is squashed into that interval,
+    ``low + (high - low) · sigmoid(net)``, starting near ``low``. DMC rewards lie in [0, 1] per
+    control step; bounded, the model cannot extrapolate to negative or huge rewards on the
+    imagined latents it never saw data for, which the actor would otherwise exploit and the
+    critic's bootstrapped targets amplify (an unbounded model drove imagined rewards to -0.9 per
+    decision and λ-returns to 100 within 300 updates in ``runs/mbac-pix``).
+    """
+
+    def __init__(self, d_z: int, d_u: int, hidden: Sequence[int] = (256, 256),
+                 reward_range: tuple[float, float] | None = None):
         super().__init__()
         self.net = mlp(d_z + d_u, 1, hidden)
+        self.reward_range = None
+        if reward_range is not None:
+            low, high = (float(v) for v in reward_range)
+            if not high > low:
+                raise ValueError(f"reward_range must be (low, high) with high > low, "
+                                 f"got {reward_range}")
+            self.reward_range = (low, high)
+            with torch.no_grad():  # start predicting ~2 % of the range above low
+                self.net[-1].bias.fill_(-4.0)
 
     def forward(self, z: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([z, u], dim=-1))
+        out = self.net(torch.cat([z, u], dim=-1))
+        if self.reward_range is None:
+            return out
+        low, high = self.reward_range
+        return low + (high - low) * torch.sigmoid(out)
 
 
-def make_reward_module(d_z: int, d_u: int, hidden: Sequence[int] = (256, 256)
-                       ) -> TensorDictModule:
-    """The reward model with keys: in ``["z", "action"]``, out ``["reward"]``."""
-    return TensorDictModule(RewardModel(d_z, d_u, hidden), in_keys=["z", "action"],
-                            out_keys=["reward"])
+def make_reward_module(d_z: int, d_u: int, hidden: Sequence[int] = (256, 256), *,
+                       reward_range: tuple[float, float] | None = None) -> TensorDictModule:
+    """The reward model with keys: in ``["z", "action"]``, out ``["reward"]``; optionally
+    bounded to ``reward_range``."""
+    return TensorDictModule(RewardModel(d_z, d_u, hidden, reward_range),
+                            in_keys=["z", "action"], out_keys=["reward"])
 
 
 class _ScaleFloor(nn.Module):

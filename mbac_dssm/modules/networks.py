@@ -13,6 +13,14 @@ from torch import nn
 from mbac_dssm.modules.distributions import scale_from_raw
 
 
+def _channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in channels-last layout (faster CPU convolutions), except under functorch's
+    transforms (``vmap``: the per-sample gradients of the Fisher), which do not support it."""
+    if torch._C._functorch.is_functorch_wrapped_tensor(x):
+        return x
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation=nn.ReLU) -> nn.Sequential:
     """``Linear → act`` for each hidden width, then a last ``Linear``."""
     layers: list[nn.Module] = []
@@ -109,7 +117,7 @@ class ConvEncoder(nn.Module, _ConvPrecision):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         batch = x.shape[:-3]
-        x = x.reshape(-1, *x.shape[-3:]).contiguous(memory_format=torch.channels_last)
+        x = _channels_last(x.reshape(-1, *x.shape[-3:]))
         with self._autocast(x):
             h = self.conv(x)
         loc, raw = self.head(h.float()).reshape(*batch, -1).chunk(2, dim=-1)
@@ -140,7 +148,7 @@ class ConvDecoder(nn.Module, _ConvPrecision):
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         batch = y.shape[:-1]
         h = torch.relu(self.head(y)).reshape(-1, self.c0, self.side, self.side)
-        h = h.contiguous(memory_format=torch.channels_last)
+        h = _channels_last(h)
         with self._autocast(h):
             x = self.deconv(h)
         return x.float().contiguous().reshape(*batch, 3, self.image_size, self.image_size)
