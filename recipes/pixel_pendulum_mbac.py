@@ -41,6 +41,7 @@ from mbac_dssm.envs import ENV_NAMES, get_task, make_env, standard_episode_steps
 from mbac_dssm.envs.policies import UniformRandomPolicy
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.modules.networks import resolve_conv_precision
 from mbac_dssm.objectives import (METHODS, REWO, BayesianUpdateLoss, DVBFLoss,
                                   world_model_param_groups)
 from mbac_dssm.objectives.actor_critic import ImaginedActorCriticLoss
@@ -102,9 +103,10 @@ class Config:
     """latent state size (§5.2: 8)"""
     conv_channels: tuple[int, ...] | None = None
     """pixel encoder channels"""
-    conv_precision: str = "float32"
-    """precision of the frame convolutions: float32, or bfloat16 (autocast; ~1.25x faster
-    updates on CPUs with AVX-512 BF16, weights and losses stay float32)"""
+    conv_precision: str = "auto"
+    """precision of the frame convolutions: float32, bfloat16 (autocast; weights and losses stay
+    float32), or auto: bfloat16 on a CPU with native AVX-512 BF16 (~1.25x more updates in the
+    same minutes), float32 elsewhere"""
     lr_model: float = 5e-4
     """sequence-model (and reward-model) Adam learning rate (Table B.3)"""
     lr_actor: float = 1e-4
@@ -166,6 +168,7 @@ def resolve(cfg: Config) -> Config:
     preset = cfg.preset or default_preset(device)
     values = {**sequence_model_preset(cfg.env, preset), **mbac_preset(cfg.env, preset)}
     return fill_unset(cfg, values, device=device, preset=preset,
+                      conv_precision=resolve_conv_precision(cfg.conv_precision, device),
                       out=cfg.out or f"runs/mbac-{cfg.env}-{cfg.method}-s{cfg.seed}")
 
 

@@ -120,3 +120,14 @@ def test_bfloat16_conv_precision_matches_float32_closely_and_keeps_float32_outpu
     assert (frame_fast - frame_exact).abs().max() < 0.02 * frame_exact.abs().max() + 1e-3
     with pytest.raises(ValueError, match="float32"):
         MultiLevelDVBF(WorldModelConfig(**{**config.as_dict(), "conv_precision": "half"}))
+
+
+def test_auto_conv_precision_is_bfloat16_only_on_a_cpu_with_native_support():
+    from mbac_dssm.modules.networks import resolve_conv_precision
+
+    native = torch.cpu._is_avx512_bf16_supported()
+    assert resolve_conv_precision("auto", "cpu") == ("bfloat16" if native else "float32")
+    assert resolve_conv_precision("auto", "cuda") == "float32"
+    assert resolve_conv_precision("bfloat16", "cpu") == "bfloat16"
+    with pytest.raises(ValueError, match="auto"):
+        resolve_conv_precision("float16", "cpu")

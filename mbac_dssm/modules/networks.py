@@ -71,6 +71,19 @@ class Transition(nn.Module):
 CONV_PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
 
 
+def resolve_conv_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """``"auto"`` → ``"bfloat16"`` on a CPU with native AVX-512 BF16 (where it is ~1.25x faster
+    per pixel update), ``"float32"`` elsewhere (emulated bfloat16 is slower); other values are
+    checked and returned."""
+    if precision == "auto":
+        native = getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
+        return "bfloat16" if torch.device(device).type == "cpu" and native else "float32"
+    if precision not in CONV_PRECISIONS:
+        raise ValueError(f"unknown conv precision {precision!r}; choose one of "
+                         f"{['auto', *CONV_PRECISIONS]}")
+    return precision
+
+
 class _ConvPrecision:
     """Channels-last activations and, optionally, bfloat16 autocast for a conv net.
 
