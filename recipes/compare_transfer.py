@@ -10,8 +10,8 @@ one run folder per method and seed, and:
 * ``curves.png``: validation MSE-30, NLL and KL-z against updates, mean ± spread over seeds
   (Figures 5.1 and 5.4);
 * ``compare.json`` and ``compare.md``: per method the updates until the initial phase ends and
-  the updates until the validation MSE-30 first reaches scratch's final one, per seed and
-  averaged; final MSE-30, NLL, KL-z and probe R²;
+  the updates until the validation MSE-30 first reaches scratch's final one (median over
+  seeds), per seed and averaged; final MSE-30, NLL, KL-z and probe R²;
 * the latent manifolds of every run (``<method>-s<seed>/latent_manifold.png``, Figures 5.2, 5.3).
 """
 from __future__ import annotations
@@ -95,7 +95,9 @@ def first_reach(val_rows: list[dict], target: float) -> int | None:
 
 
 def summarise(results: dict[str, list[dict]]) -> dict:
-    scratch_final = (float(np.mean([r["val"][-1]["val_mse30"] for r in results["scratch"]]))
+    # the median: an untrained transition can make one scratch seed's MSE-30 diverge (10^6 on
+    # pixels), which would make a mean reference meaningless
+    scratch_final = (float(np.median([r["val"][-1]["val_mse30"] for r in results["scratch"]]))
                      if "scratch" in results else None)
     table = {}
     for method, runs in results.items():
@@ -148,7 +150,7 @@ def plot(results: dict[str, list[dict]], out: Path, title: str) -> Path:
 
 def markdown(summary: dict, cfg: Config) -> str:
     lines = [f"# {cfg.env}: scratch vs pt vs bu ({cfg.seeds} seeds, {cfg.updates} updates)", "",
-             f"Base: `{cfg.base}`. Scratch's final validation MSE-30 (mean over seeds): "
+             f"Base: `{cfg.base}`. Scratch's final validation MSE-30 (median over seeds): "
              f"{summary['scratch_final_val_mse30']:.4g}.", "",
              "| method | initial phase ends (per seed) | updates to scratch's final MSE-30 "
              "(per seed) | final MSE-30 (naive) | NLL | KL-z | probe R² |",
