@@ -22,19 +22,25 @@ def deterministic_nelbo(model, x, u):
     return t.rec + t.kl_z + t.kl_y
 
 
+def brute_force_fisher(model, x, u, names):
+    """Mean squared per-sequence gradient, one backward pass per sequence."""
+    params = dict(model.named_parameters())
+    brute = {n: torch.zeros_like(params[n]) for n in names}
+    for i in range(x.shape[0]):
+        model.zero_grad()
+        deterministic_nelbo(model, x[i:i + 1], u[i:i + 1]).backward()
+        for n in names:
+            brute[n] += params[n].grad.pow(2) / x.shape[0]
+    return brute
+
+
 def test_diagonal_fisher_matches_a_brute_force_per_sequence_loop():
     torch.manual_seed(0)
     wm = tiny_world_model()
     x, u = torch.randn(5, 6, 2, dtype=torch.float64), torch.rand(5, 6, 1, dtype=torch.float64)
     names = [n for n, _ in wm.psi_named_parameters()]
     fisher = diagonal_fisher(wm, deterministic_nelbo, [(x[:3], u[:3]), (x[3:], u[3:])], names)
-    params = dict(wm.named_parameters())
-    brute = {n: torch.zeros_like(params[n]) for n in names}
-    for i in range(5):
-        wm.zero_grad()
-        deterministic_nelbo(wm, x[i:i + 1], u[i:i + 1]).backward()
-        for n in names:
-            brute[n] += params[n].grad.pow(2) / 5
+    brute = brute_force_fisher(wm, x, u, names)
     assert set(fisher) == set(names)
     for n in names:
         torch.testing.assert_close(fisher[n], brute[n])
@@ -55,13 +61,7 @@ def test_fisher_of_a_pixel_model_matches_per_sequence_gradients():
     x, u = torch.rand(3, 5, 3, 16, 16), torch.rand(3, 5, 1)
     names = [n for n, _ in wm.psi_named_parameters()]
     fisher = diagonal_fisher(wm, deterministic_nelbo, [(x, u)], names)
-    params = dict(wm.named_parameters())
-    brute = {n: torch.zeros_like(params[n]) for n in names}
-    for i in range(3):
-        wm.zero_grad()
-        deterministic_nelbo(wm, x[i:i + 1], u[i:i + 1]).backward()
-        for n in names:
-            brute[n] += params[n].grad.pow(2) / 3
+    brute = brute_force_fisher(wm, x, u, names)
     for n in names:
         torch.testing.assert_close(fisher[n], brute[n], rtol=1e-3, atol=1e-6)
 

@@ -108,8 +108,8 @@ def _mbac_args(out, env_steps):
             "--init-steps", "40", "--warmup-updates", "4", "--traj-len", "20",
             "--collect-every", "3", "--eval-every", "160", "--eval-episodes", "1",
             "--final-episodes", "2", "--checkpoint-every", "2", "--batch-size", "4",
-            "--seq-len", "8", "--d-y", "4", "--d-z", "3", "--conv-channels", "8", "8", "8", "--threads", "1",
-            "--no-progress"]
+            "--seq-len", "8", "--d-y", "4", "--d-z", "3", "--conv-channels", "8", "8", "8",
+            "--threads", "1", "--no-progress"]
 
 
 def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_kill(tmp_path):

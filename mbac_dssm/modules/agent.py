@@ -27,8 +27,8 @@ class RewardModel(nn.Module):
     ``low + (high - low) · sigmoid(net)``, starting near ``low``. DMC rewards lie in [0, 1] per
     control step; bounded, the model cannot extrapolate to negative or huge rewards on the
     imagined latents it never saw data for, which the actor would otherwise exploit and the
-    critic's bootstrapped targets amplify (an unbounded model drove imagined rewards to -0.9 per
-    decision and λ-returns to 100 within 300 updates in ``runs/mbac-pix``).
+    critic's bootstrapped targets amplify (in a pixel MBAC run an unbounded model drove imagined
+    rewards to -0.9 per decision and λ-returns to ~100 within 800 actor-critic updates).
     """
 
     def __init__(self, d_z: int, d_u: int, hidden: Sequence[int] = (256, 256),
