@@ -29,7 +29,7 @@ import train_sequence_model as seq  # noqa: E402
 
 from mbac_dssm.agents.checkpoint import load_checkpoint  # noqa: E402
 from mbac_dssm.cli import parse_config  # noqa: E402
-from mbac_dssm.evaluation.plots import pyplot  # noqa: E402
+from mbac_dssm.evaluation.plots import plot_seed_bands  # noqa: E402
 from mbac_dssm.objectives import METHODS  # noqa: E402
 
 
@@ -125,27 +125,15 @@ def _mean(xs):
 
 
 def plot(results: dict[str, list[dict]], out: Path, title: str) -> Path:
-    plt = pyplot()
-    keys = [("val_mse30", "MSE-30", True), ("val_nll", "NLL", False), ("val_kl_z", "KL-z", True)]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
-    for (key, label, log), ax in zip(keys, axes):
-        for i, (method, runs) in enumerate(results.items()):
+    panels = {}
+    for key, label in (("val_mse30", "MSE-30"), ("val_nll", "NLL"), ("val_kl_z", "KL-z")):
+        panels[label] = {}
+        for method, runs in results.items():
             n = min(len(r["val"]) for r in runs)
             xs = [row["update"] for row in runs[0]["val"][:n]]
-            ys = np.array([[row[key] for row in r["val"][:n]] for r in runs])
-            mean, lo, hi = ys.mean(0), ys.min(0), ys.max(0)
-            ax.plot(xs, mean, color=f"C{i}", label=f"{method} (n={len(runs)})")
-            ax.fill_between(xs, lo, hi, color=f"C{i}", alpha=0.2)
-        ax.set_title(label)
-        ax.set_xlabel("updates")
-        if log:
-            ax.set_yscale("log")
-    axes[0].legend(fontsize=8)
-    fig.suptitle(title + " (line: mean over seeds, band: min-max)")
-    fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+            panels[label][method] = (xs, [[row[key] for row in r["val"][:n]] for r in runs])
+    return plot_seed_bands(panels, out, x_label="updates", title=title,
+                           log_panels=("MSE-30", "KL-z"))
 
 
 def markdown(summary: dict, cfg: Config) -> str:

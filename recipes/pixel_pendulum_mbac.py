@@ -138,6 +138,9 @@ class Config:
     """REWO threshold (the sequence-model preset of the env)"""
     lambda_rec_init: float | None = None
     """λ_rec^init"""
+    initial_phase_means: bool = False
+    """reconstruct through the latents' means during REWO's initial phase (see
+    train_sequence_model.py)"""
     zeta_bu: float | None = None
     """bu: ζ_bu"""
     lambda_bu_init: float | None = None
@@ -204,7 +207,8 @@ class Run:
             self._load_agent(load_checkpoint(cfg.agent_from))
         # losses and optimisers
         self.rewo = REWO(cfg.zeta_rec, seq["nu_rec"], cfg.lambda_rec_init).to(cfg.device)
-        self.model_loss = DVBFLoss(self.world_model, self.rewo)
+        self.model_loss = DVBFLoss(self.world_model, self.rewo,
+                                   initial_phase_means=cfg.initial_phase_means)
         if spec.pixels:
             self.model_loss.set_keys(observation="pixels")
         self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
@@ -350,6 +354,7 @@ def main(cfg: Config) -> dict:
         saved = dict(ckpt["config"])
         saved["conv_channels"] = tuple(saved["conv_channels"]) if saved["conv_channels"] else None
         saved.setdefault("reward_bound", False)  # runs saved before the flag: unbounded model
+        saved.setdefault("initial_phase_means", False)
         overrides = {k: getattr(cfg, k) for k in ("env_steps", "minutes")
                      if getattr(cfg, k) is not None}
         cfg = Config(**{**saved, **overrides, "resume": cfg.resume, "out": cfg.resume,

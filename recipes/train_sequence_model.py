@@ -96,6 +96,10 @@ class Config:
     """ν_rec, rate of λ_rec's update (preset: 1)"""
     lambda_rec_init: float | None = None
     """λ_rec^init (preset; Table B.1: 10, B.2: 100)"""
+    initial_phase_means: bool = False
+    """reconstruct through the latents' means during REWO's initial phase (draws collapse every
+    standard deviation to its floor there, and the KLs start at ~1e8 nats when the main phase
+    begins); draws in the main phase"""
     tau1: float = 1.0
     """τ1 of Klushyn's update (relaxation toward 1)"""
     tau2: float = 1.0
@@ -187,7 +191,7 @@ def main(cfg: Config) -> dict:
     # Line 1-2 of Algorithm 2: dual variables and the initial phase.
     rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
                 ma_rate=cfg.ma_rate).to(cfg.device)
-    loss = DVBFLoss(world_model, rewo)
+    loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means)
     curriculum = None
     if cfg.method == "bu":
         if "fisher" not in base:

@@ -81,3 +81,27 @@ def test_rewo_state_survives_a_state_dict_round_trip():
     b.load_state_dict(a.state_dict())
     assert b.initial_phase == a.initial_phase and b.lambda_rec == a.lambda_rec
     assert int(b.updates) == 4 and b.rec.ma.item() == a.rec.ma.item()
+
+
+def test_initial_phase_means_reconstructs_through_the_means_until_the_main_phase():
+    from tensordict import TensorDict
+
+    from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+    from mbac_dssm.objectives import DVBFLoss
+
+    wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_y=4, d_z=3))
+    batch = TensorDict(observation=torch.randn(4, 10, 2), action=torch.rand(4, 10, 1) * 2 - 1,
+                       batch_size=[4, 10])
+    means = DVBFLoss(wm, REWO(zeta_rec=-1e9, lambda_init=10.0), initial_phase_means=True)
+    draws = DVBFLoss(wm, REWO(zeta_rec=-1e9, lambda_init=10.0))
+    a, b = means(batch.clone())["rec"], means(batch.clone())["rec"]
+    exact = wm.elbo_terms(batch["observation"], batch["action"], sample_latents=False).rec
+    assert a == b and torch.allclose(a, exact)
+    assert draws(batch.clone())["rec"] != draws(batch.clone())["rec"]
+    # the posterior written for downstream losses is the mean path too
+    td = batch.clone()
+    means(td)
+    z_mean = wm.filter(batch["observation"], batch["action"], sample_latents=False).z
+    torch.testing.assert_close(td["posterior", "z"], z_mean)
+    means.rewo._initial_phase.fill_(False)  # main phase: draws again
+    assert means(batch.clone())["rec"] != means(batch.clone())["rec"]

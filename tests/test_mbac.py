@@ -1,4 +1,5 @@
 """Model-based actor-critic parts: imagination, λ-returns, online filtering, the full loop."""
+import dataclasses
 import json
 import os
 import signal
@@ -220,3 +221,41 @@ def test_bounded_reward_model_stays_in_range_and_fits_rewards_inside_it():
     assert loss(batch)["reward_mse"].item() < 0.05 * first
     with pytest.raises(ValueError, match="high > low"):
         make_reward_module(2, 1, reward_range=(1.0, 1.0))
+
+
+def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import compare_mbac as compare
+    import train_sequence_model as seq
+    from mbac_dssm.data import collect_dataset
+
+    data = tmp_path / "pend"
+    collect_dataset("pendulum-state", episodes=6, steps=40, out=data, progress=False)
+    seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "base"),
+                        updates=4, d_y=4, d_z=3, batch_size=4, seq_len=8, val_every=100,
+                        fisher_batches=1, progress=False, threads=1))
+    tiny = ("--init-steps 40 --warmup-updates 2 --traj-len 20 --collect-every 2 --eval-every 80 "
+            "--eval-episodes 1 --final-episodes 2 --batch-size 4 --seq-len 8 --env-steps 240")
+    cfg = compare.Config(base=str(tmp_path / "base" / "checkpoint.pt"), env="pendulum-state",
+                         seeds=(0,), run_args=tiny, jobs=2, threads=1, out=str(tmp_path / "cmp"))
+    summary = compare.main(cfg)
+    rows = summary["methods"]
+    assert set(rows) == {"scratch", "pt", "bu"}
+    for method, row in rows.items():
+        run = json.loads((tmp_path / "cmp" / f"{method}-s0" / "summary.json").read_text())
+        assert run["method"] == method and run["env_steps"] == 240 and run["seed"] == 0
+        assert row["eval_return"] == [run["eval_return"]]  # the table quotes the runs
+        ckpt = load_checkpoint(tmp_path / "cmp" / f"{method}-s0" / "checkpoint.pt")
+        assert (ckpt["world_model_config"]["d_y"], ckpt["world_model_config"]["d_z"]) == (4, 3)
+        assert (ckpt["config"]["init_from"] is None) == (method == "scratch")
+    assert rows["bu"]["beats_scratch"] == [rows["bu"]["eval_return"][0]
+                                           > rows["scratch"]["eval_return"][0]]
+    assert "| bu |" in (tmp_path / "cmp" / "compare.md").read_text()
+    assert (tmp_path / "cmp" / "returns.png").stat().st_size > 0
+    # a second seed: only its runs are launched, seed 0's are reused
+    summary = compare.main(dataclasses.replace(cfg, seeds=(0, 1), methods=("scratch", "bu")))
+    assert summary["methods"]["bu"]["seeds"] == [0, 1]
+    log = (tmp_path / "cmp" / "bu-s0" / "run.log").read_text()
+    assert log.count("$ ") == 1
+    with pytest.raises(SystemExit, match="unknown methods"):
+        compare.main(dataclasses.replace(cfg, methods=("sac",)))

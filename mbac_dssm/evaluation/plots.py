@@ -54,6 +54,28 @@ def plot_curves(history: Sequence[Mapping[str, float]], keys: Sequence[str], out
     return _save(fig, out)
 
 
+def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence]]],
+                    out: str | Path, *, x_label: str, title: str = "",
+                    log_panels: Sequence[str] = ()) -> Path:
+    """Curves of several methods over seeds: per panel ``{method: (xs, ys)}`` with ``ys`` one
+    row per seed; the line is the mean over seeds, the band their min-max."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 3.6), squeeze=False)
+    for ax, (panel, curves) in zip(axes.flat, panels.items()):
+        for i, (method, (xs, ys)) in enumerate(curves.items()):
+            ys = np.asarray(ys, dtype=float)
+            ax.plot(xs, ys.mean(0), color=f"C{i}", label=f"{method} (n={len(ys)})")
+            ax.fill_between(xs, ys.min(0), ys.max(0), color=f"C{i}", alpha=0.2)
+        ax.set_title(panel, fontsize=10)
+        ax.set_xlabel(x_label)
+        if panel in log_panels:
+            ax.set_yscale("log")
+    axes.flat[0].legend(fontsize=8)
+    fig.suptitle(f"{title} (line: mean over seeds, band: min-max)".strip(), fontsize=10)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
 @torch.no_grad()
 def plot_reconstructions(world_model: MultiLevelDVBF, episode: TensorDictBase, obs_key: str,
                          out: str | Path, *, horizon: int = 30, observation_names=None,

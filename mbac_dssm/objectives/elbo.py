@@ -34,6 +34,12 @@ class DVBFLoss(LossModule):
     Args:
         world_model: the :class:`~mbac_dssm.modules.MultiLevelDVBF`.
         rewo: the REWO controller (its state is part of this loss's ``state_dict``).
+        initial_phase_means: in REWO's initial phase, reconstruct through the latents' *means*
+            (``sample_latents=False``) instead of draws. With draws, a reconstruction-only
+            objective drives every standard deviation to its floor, and the KL terms that the
+            main phase switches on start at ~10⁸ nats (measured on pixels); with means the
+            scales keep their initial values until the KLs can shape them. Draws again in the
+            main phase.
 
     Example:
         >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
@@ -63,10 +69,12 @@ class DVBFLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, world_model: MultiLevelDVBF, rewo: REWO):
+    def __init__(self, world_model: MultiLevelDVBF, rewo: REWO, *,
+                 initial_phase_means: bool = False):
         super().__init__()
         self.world_model = world_model
         self.rewo = rewo
+        self.initial_phase_means = bool(initial_phase_means)
         if world_model.config.pixels:
             self.set_keys(observation="pixels")
 
@@ -80,7 +88,8 @@ class DVBFLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x = tensordict.get(self.tensor_keys.observation)
         u = tensordict.get(self.tensor_keys.action)
-        terms, z = self.world_model.elbo_terms(x, u, return_latents=True)
+        sample = not (self.initial_phase_means and self.rewo.initial_phase)
+        terms, z = self.world_model.elbo_terms(x, u, sample_latents=sample, return_latents=True)
         tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
         return TensorDict({
