@@ -138,9 +138,9 @@ class Config:
     """REWO threshold (the sequence-model preset of the env)"""
     lambda_rec_init: float | None = None
     """λ_rec^init"""
-    initial_phase_means: bool = False
-    """reconstruct through the latents' means during REWO's initial phase (see
-    train_sequence_model.py)"""
+    initial_phase_means: bool | None = None
+    """reconstruct through the latents' means during REWO's initial phase, draws in the main phase
+    (preset: on for pixels, off for the state pendulum; see train_sequence_model.py)"""
     zeta_bu: float | None = None
     """bu: ζ_bu"""
     lambda_bu_init: float | None = None

@@ -96,10 +96,10 @@ class Config:
     """ν_rec, rate of λ_rec's update (preset: 1)"""
     lambda_rec_init: float | None = None
     """λ_rec^init (preset; Table B.1: 10, B.2: 100)"""
-    initial_phase_means: bool = False
-    """reconstruct through the latents' means during REWO's initial phase (draws collapse every
-    standard deviation to its floor there, and the KLs start at ~1e8 nats when the main phase
-    begins); draws in the main phase"""
+    initial_phase_means: bool | None = None
+    """reconstruct through the latents' means during REWO's initial phase, draws in the main phase
+    (preset: on for pixels, where draws collapse every standard deviation to its floor and the
+    KLs start at ~1e8 nats when the main phase begins; off for the state tasks)"""
     tau1: float = 1.0
     """τ1 of Klushyn's update (relaxation toward 1)"""
     tau2: float = 1.0
