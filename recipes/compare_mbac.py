@@ -134,11 +134,13 @@ def summarise(results: dict[str, list[dict]]) -> dict:
 
 
 def plot(results: dict[str, list[dict]], out: Path, title: str) -> Path:
+    """Returns at the env steps every seed of a method was evaluated at (a run's later evaluation
+    at the same env step, e.g. its final one over more episodes, replaces the earlier)."""
     curves = {}
     for method, runs in results.items():
-        n = min(len(r["evals"]) for r in runs)
-        xs = [row["env_steps"] for row in runs[0]["evals"][:n]]
-        curves[method] = (xs, [[row["return_standard"] for row in r["evals"][:n]] for r in runs])
+        by_step = [{row["env_steps"]: row["return_standard"] for row in r["evals"]} for r in runs]
+        steps = sorted(set.intersection(*(set(d) for d in by_step)))
+        curves[method] = (steps, [[d[x] for x in steps] for d in by_step])
     return plot_seed_bands({"evaluation return (standard episode)": curves}, out,
                            x_label="env steps", title=title)
 
