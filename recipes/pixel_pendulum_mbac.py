@@ -140,7 +140,7 @@ class Config:
     """λ_rec^init"""
     initial_phase_means: bool | None = None
     """reconstruct through the latents' means during REWO's initial phase, draws in the main phase
-    (preset: on for pixels, off for the state pendulum; see train_sequence_model.py)"""
+    (preset: off; see train_sequence_model.py and docs/results.md)"""
     zeta_bu: float | None = None
     """bu: ζ_bu"""
     lambda_bu_init: float | None = None

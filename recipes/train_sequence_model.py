@@ -98,8 +98,8 @@ class Config:
     """λ_rec^init (preset; Table B.1: 10, B.2: 100)"""
     initial_phase_means: bool | None = None
     """reconstruct through the latents' means during REWO's initial phase, draws in the main phase
-    (preset: on for pixels, where draws collapse every standard deviation to its floor and the
-    KLs start at ~1e8 nats when the main phase begins; off for the state tasks)"""
+    (on pixels, draws collapse every standard deviation to its floor and the KLs start at ~1e8
+    nats when the main phase begins; preset: off, see docs/results.md)"""
     tau1: float = 1.0
     """τ1 of Klushyn's update (relaxation toward 1)"""
     tau2: float = 1.0

@@ -52,11 +52,11 @@ def test_recipe_writes_summary_checkpoint_fisher_and_pictures(base_run):
                  "validation_curves.png"):
         assert (out / name).stat().st_size > 5000
     assert list((out / "logs").rglob("*.csv"))  # TorchRL's CSV logger
-    # the state tasks keep draws in REWO's initial phase; pixel presets reconstruct via the means
+    # draws in REWO's initial phase unless asked (the preset fills the flag)
     assert ckpt["config"]["initial_phase_means"] is False
-    assert seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu")).initial_phase_means
-    assert not seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu",
-                                      initial_phase_means=False)).initial_phase_means
+    assert not seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu")).initial_phase_means
+    assert seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu",
+                                  initial_phase_means=True)).initial_phase_means
 
 
 def test_transfer_with_other_latent_sizes_stops_before_training_naming_them(base_run, tmp_path):

@@ -60,7 +60,10 @@ def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Seq
     """Curves of several methods over seeds: per panel ``{method: (xs, ys)}`` with ``ys`` one
     row per seed; the line is the mean over seeds, the band their min-max."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.4 * len(panels), 3.6), squeeze=False)
+    from matplotlib.ticker import MaxNLocator
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(6.0, 4.4 * len(panels)), 3.8),
+                             squeeze=False)
     for ax, (panel, curves) in zip(axes.flat, panels.items()):
         for i, (method, (xs, ys)) in enumerate(curves.items()):
             ys = np.asarray(ys, dtype=float)
@@ -68,10 +71,11 @@ def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Seq
             ax.fill_between(xs, ys.min(0), ys.max(0), color=f"C{i}", alpha=0.2)
         ax.set_title(panel, fontsize=10)
         ax.set_xlabel(x_label)
+        ax.xaxis.set_major_locator(MaxNLocator(5))
         if panel in log_panels:
             ax.set_yscale("log")
     axes.flat[0].legend(fontsize=8)
-    fig.suptitle(f"{title} (line: mean over seeds, band: min-max)".strip(), fontsize=10)
+    fig.suptitle(f"{title}\n(line: mean over seeds, band: min-max)".strip(), fontsize=9)
     fig.tight_layout()
     return _save(fig, out)
 
