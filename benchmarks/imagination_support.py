@@ -36,12 +36,7 @@ from mbac_dssm.agents.checkpoint import load_checkpoint  # noqa: E402
 def load_run(folder: str) -> mbac.Run:
     """The run of ``folder`` as it was at its last checkpoint."""
     ckpt = load_checkpoint(Path(folder) / "checkpoint.pt")
-    saved = dict(ckpt["config"])
-    saved["conv_channels"] = tuple(saved["conv_channels"]) if saved["conv_channels"] else None
-    saved.setdefault("reward_bound", False)
-    saved.setdefault("initial_phase_means", False)
-    cfg = mbac.Config(**{**saved, "out": folder, "resume": folder, "progress": False})
-    run = mbac.Run(cfg)
+    run = mbac.Run(mbac.saved_config(ckpt, folder, progress=False))
     run.restore(ckpt)
     return run
 

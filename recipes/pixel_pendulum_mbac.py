@@ -138,9 +138,9 @@ class Config:
     """REWO threshold (the sequence-model preset of the env)"""
     lambda_rec_init: float | None = None
     """λ_rec^init"""
-    initial_phase_means: bool | None = None
+    initial_phase_means: bool = False
     """reconstruct through the latents' means during REWO's initial phase, draws in the main phase
-    (preset: off; see train_sequence_model.py and docs/results.md)"""
+    (see train_sequence_model.py and docs/results.md)"""
     zeta_bu: float | None = None
     """bu: ζ_bu"""
     lambda_bu_init: float | None = None
@@ -348,17 +348,21 @@ class Run:
         self.replay.loads(self.out / "replay")
 
 
+def saved_config(ckpt: dict, folder: str, **overrides) -> Config:
+    """The config a checkpoint was written with, to continue (or inspect) the run in ``folder``."""
+    saved = dict(ckpt["config"])
+    saved["conv_channels"] = tuple(saved["conv_channels"]) if saved["conv_channels"] else None
+    saved.setdefault("reward_bound", False)  # runs saved before the flag: unbounded model
+    saved.setdefault("initial_phase_means", False)
+    return Config(**{**saved, **overrides, "resume": folder, "out": folder})
+
+
 def main(cfg: Config) -> dict:
     if cfg.resume:
         ckpt = load_checkpoint(Path(cfg.resume) / "checkpoint.pt")
-        saved = dict(ckpt["config"])
-        saved["conv_channels"] = tuple(saved["conv_channels"]) if saved["conv_channels"] else None
-        saved.setdefault("reward_bound", False)  # runs saved before the flag: unbounded model
-        saved.setdefault("initial_phase_means", False)
         overrides = {k: getattr(cfg, k) for k in ("env_steps", "minutes")
                      if getattr(cfg, k) is not None}
-        cfg = Config(**{**saved, **overrides, "resume": cfg.resume, "out": cfg.resume,
-                        "progress": cfg.progress})
+        cfg = saved_config(ckpt, cfg.resume, progress=cfg.progress, **overrides)
     else:
         cfg = resolve(cfg)
         ckpt = None

@@ -96,10 +96,11 @@ class Config:
     """ν_rec, rate of λ_rec's update (preset: 1)"""
     lambda_rec_init: float | None = None
     """λ_rec^init (preset; Table B.1: 10, B.2: 100)"""
-    initial_phase_means: bool | None = None
+    initial_phase_means: bool = False
     """reconstruct through the latents' means during REWO's initial phase, draws in the main phase
     (on pixels, draws collapse every standard deviation to its floor and the KLs start at ~1e8
-    nats when the main phase begins; preset: off, see docs/results.md)"""
+    nats when the main phase begins; off by default: with it, a barely trained pixel model's
+    online filter once followed an unstable transition to inf, docs/method.md)"""
     tau1: float = 1.0
     """τ1 of Klushyn's update (relaxation toward 1)"""
     tau2: float = 1.0

@@ -159,9 +159,9 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
     assert {"psi_star", "fisher", "agent", "world_model_config"} <= set(after)
 
 
-def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path):
+def _tiny_state_base(tmp_path):
+    """A 4-update pendulum-state sequence model (d_y 4, d_z 3) with ψ* and F at tmp_path/base."""
     sys.path.insert(0, str(ROOT / "recipes"))
-    import pixel_pendulum_mbac as mbac
     import train_sequence_model as seq
     from mbac_dssm.data import collect_dataset
 
@@ -170,6 +170,13 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "base"),
                         updates=4, d_y=4, d_z=3, batch_size=4, seq_len=8, val_every=100,
                         fisher_batches=1, progress=False, threads=1))
+
+
+def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import pixel_pendulum_mbac as mbac
+
+    _tiny_state_base(tmp_path)
     tiny = dict(init_steps=40, warmup_updates=2, traj_len=20, collect_every=2, eval_every=10_000,
                 eval_episodes=1, final_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8,
                 d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
@@ -226,14 +233,8 @@ def test_bounded_reward_model_stays_in_range_and_fits_rewards_inside_it():
 def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(tmp_path):
     sys.path.insert(0, str(ROOT / "recipes"))
     import compare_mbac as compare
-    import train_sequence_model as seq
-    from mbac_dssm.data import collect_dataset
 
-    data = tmp_path / "pend"
-    collect_dataset("pendulum-state", episodes=6, steps=40, out=data, progress=False)
-    seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "base"),
-                        updates=4, d_y=4, d_z=3, batch_size=4, seq_len=8, val_every=100,
-                        fisher_batches=1, progress=False, threads=1))
+    _tiny_state_base(tmp_path)
     tiny = ("--init-steps 40 --warmup-updates 2 --traj-len 20 --collect-every 2 --eval-every 80 "
             "--eval-episodes 1 --final-episodes 2 --batch-size 4 --seq-len 8 --env-steps 240")
     cfg = compare.Config(base=str(tmp_path / "base" / "checkpoint.pt"), env="pendulum-state",

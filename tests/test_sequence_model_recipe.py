@@ -52,7 +52,7 @@ def test_recipe_writes_summary_checkpoint_fisher_and_pictures(base_run):
                  "validation_curves.png"):
         assert (out / name).stat().st_size > 5000
     assert list((out / "logs").rglob("*.csv"))  # TorchRL's CSV logger
-    # draws in REWO's initial phase unless asked (the preset fills the flag)
+    # draws in REWO's initial phase unless asked
     assert ckpt["config"]["initial_phase_means"] is False
     assert not seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu")).initial_phase_means
     assert seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu",

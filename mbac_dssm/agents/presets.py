@@ -17,19 +17,12 @@ import math
 PIXEL_OBS_SCALE = 1.0 / math.sqrt(2.0 * math.pi)
 PRESETS: tuple[str, ...] = ("cpu", "full")
 
-# initial_phase_means: REWO's initial phase reconstructs through the latents' means (DVBFLoss).
-# On pixels, draws there drove every std to its floor and the main phase began with KL_y ~ 1e8
-# nats, after which the model fell back to the mean frame and its transition never learnt to
-# predict (docs/results.md). It is off by default everywhere: with it, a barely trained pixel
-# model's fusion can trust an unstable transition with its std at the floor, and the online
-# filter then diverged to inf over a 250-decision evaluation (the CI loop test, 2026-12-13).
 _STATE_PENDULUM = dict(d_y=8, d_z=4, obs_scale=0.1, zeta_rec=-2.5, lambda_rec_init=10.0,
-                       nu_rec=1.0, lambda_bu_init=5.0, nu_bu=100.0, zeta_bu=0.001,
-                       initial_phase_means=False)
+                       nu_rec=1.0, lambda_bu_init=5.0, nu_bu=100.0, zeta_bu=0.001)
 _CARTPOLE = dict(d_y=8, d_z=4, obs_scale=0.1, zeta_rec=-2.0, lambda_rec_init=10.0, nu_rec=1.0,
-                 lambda_bu_init=5.0, nu_bu=100.0, zeta_bu=0.001, initial_phase_means=False)
+                 lambda_bu_init=5.0, nu_bu=100.0, zeta_bu=0.001)
 _PIXELS = dict(d_y=8, d_z=4, obs_scale=PIXEL_OBS_SCALE, lambda_rec_init=100.0, nu_rec=1.0,
-               lambda_bu_init=4.0, nu_bu=100.0, zeta_bu=0.3, initial_phase_means=False)
+               lambda_bu_init=4.0, nu_bu=100.0, zeta_bu=0.3)
 
 SEQUENCE_MODEL_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-state", "full"): dict(_STATE_PENDULUM, batch_size=512, seq_len=32, episodes=3000,
