@@ -20,25 +20,11 @@ then optimises what the reward model and critic extrapolate there (docs/results.
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-
-import pixel_pendulum_mbac as mbac  # noqa: E402
-
-from mbac_dssm.agents.checkpoint import load_checkpoint  # noqa: E402
-
-
-def load_run(folder: str) -> mbac.Run:
-    """The run of ``folder`` as it was at its last checkpoint."""
-    ckpt = load_checkpoint(Path(folder) / "checkpoint.pt")
-    run = mbac.Run(mbac.saved_config(ckpt, folder, progress=False))
-    run.restore(ckpt)
-    return run
+from mbac_dssm.agents.mbac import MBACAgent
 
 
 def outside_share(z: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> float:
@@ -47,11 +33,11 @@ def outside_share(z: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> flo
 
 
 @torch.no_grad()
-def diagnose(run: mbac.Run, starts: int, batches: int) -> dict:
+def diagnose(run: MBACAgent, starts: int, batches: int) -> dict:
     wm, d_z = run.world_model, run.cfg.d_z
     rows = []
     for _ in range(batches):
-        batch = run.sample()
+        batch = run.loader.sample()
         u = batch.get("action")
         z = wm.filter(batch.get(run.obs_key), u, sample_latents=False).z_loc
         flat = z.reshape(-1, d_z)
@@ -62,7 +48,7 @@ def diagnose(run: mbac.Run, starts: int, batches: int) -> dict:
         err = (pred - target).norm(dim=-1).mean()
         naive = (z[:, :-1].reshape(-1, d_z) - target).norm(dim=-1).mean()
         pick = torch.randperm(flat.shape[0])[:starts]
-        traj = run.ac_loss.imagine(TensorDict(z=flat[pick], batch_size=[len(pick)]))
+        traj = run.ac_trainer.loss.imagine(TensorDict(z=flat[pick], batch_size=[len(pick)]))
         actor_z = traj.get(("next", "z"))
         zz, random_z = flat[pick], []
         for _ in range(run.cfg.horizon):
@@ -72,7 +58,7 @@ def diagnose(run: mbac.Run, starts: int, batches: int) -> dict:
         steps = sorted({0, 4, run.cfg.horizon - 1})
         r_post = run.agent.reward_model(TensorDict(z=flat, action=u.reshape(-1, u.shape[-1]),
                                                    batch_size=[flat.shape[0]]))["reward"]
-        value = run.ac_loss._values(TensorDict(z=flat, batch_size=[flat.shape[0]]), target=False)
+        value = run.agent.critic(TensorDict(z=flat, batch_size=[flat.shape[0]]))["state_value"]
         rows.append({
             "one_step_error_ratio": float(err / naive),
             **{f"outside_actor_h{s + 1}": outside_share(actor_z[:, s], low, high) for s in steps},
@@ -99,7 +85,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     for folder in args.runs:
         torch.manual_seed(0)
-        d = diagnose(load_run(folder), args.starts, args.batches)
+        d = diagnose(MBACAgent.resume(folder, progress=False), args.starts, args.batches)
         actor = " / ".join(f"{v:.2f}" for k, v in d.items() if k.startswith("outside_actor"))
         rand = " / ".join(f"{v:.2f}" for k, v in d.items() if k.startswith("outside_random"))
         print(f"{folder}\n  one-step error / naive {d['one_step_error_ratio']:.3f}"

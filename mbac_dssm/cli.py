@@ -1,18 +1,33 @@
 """Command lines generated from config dataclasses (one flag per field, ``--help`` from docstrings).
 
 Each field of a recipe's config dataclass becomes ``--kebab-case-name``; its type annotation gives
-the parser type, its default the default, and the string literal written under the field (the
-CleanRL style) its help text.
+the parser type (``Literal[...]`` gives the choices), its default the default, and the string
+literal written under the field (the CleanRL style) its help text.
+
+Presets: a recipe may pass ``defaults_for(partial) -> dict``. The command line is then read twice:
+once for the fields that choose a preset (``--env``, ``--preset``, ...), and once more with the
+preset's values as the parser's defaults, so that ``--help`` and ``--print-config`` show the value
+every field will really have for that env and preset::
+
+    python recipes/pixel_pendulum_mbac.py --env pendulum-state --preset cpu --help
+    python recipes/pixel_pendulum_mbac.py --env pendulum-state --print-config
+
+We keep this small module rather than tyro or hydra: it reads the same field docstrings and
+``Literal`` choices as tyro, adds preset-aware defaults (which neither gives without a config
+tree), and keeps the recipes free of a second config language.
 """
 from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
+import json
+import sys
 import textwrap
 import typing
-from typing import Any, Sequence, TypeVar
+from typing import Any, Callable, Literal, Sequence, TypeVar
 
 T = TypeVar("T")
 
@@ -47,36 +62,49 @@ def _parser_type(annotation) -> tuple[Any, dict]:
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
         inner = [a for a in args if a is not type(None)]
         return _parser_type(inner[0])
+    if origin is Literal:
+        return type(args[0]), {"choices": list(args)}
     if origin in (tuple, list):
-        return args[0], {"nargs": "+"}
+        inner, extra = _parser_type(args[0])
+        return inner, {**extra, "nargs": "+"}
     if annotation is bool:
         return None, {"action": argparse.BooleanOptionalAction}
     return annotation, {}
 
 
-def build_parser(cls: type, *, description: str | None = None,
-                 choices: dict[str, Sequence] | None = None) -> argparse.ArgumentParser:
-    """An ``argparse`` parser with one ``--flag`` per field of dataclass ``cls``."""
-    parser = argparse.ArgumentParser(description=description,
+def field_choices(cls: type, name: str) -> tuple | None:
+    """The ``Literal`` choices of field ``name`` of dataclass ``cls`` (None if it has none)."""
+    return _parser_type(typing.get_type_hints(cls)[name])[1].get("choices")
+
+
+def _default(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def build_parser(cls: type, *, description: str | None = None, defaults: dict | None = None,
+                 add_help: bool = True) -> argparse.ArgumentParser:
+    """An ``argparse`` parser with one ``--flag`` per field of dataclass ``cls``; ``defaults``
+    replace the dataclass' own defaults (a preset's values)."""
+    parser = argparse.ArgumentParser(description=description, add_help=add_help,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
+    defaults = defaults or {}
     for f in dataclasses.fields(cls):
         ptype, extra = _parser_type(hints[f.name])
-        default = f.default if f.default is not dataclasses.MISSING else (
-            f.default_factory() if f.default_factory is not dataclasses.MISSING else None)
+        default = defaults.get(f.name, _default(f))
         kwargs = {"default": default, "help": docs.get(f.name, ""), **extra}
         if ptype is not None:
             kwargs["type"] = ptype
-        if choices and f.name in choices:
-            kwargs["choices"] = choices[f.name]
         parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kwargs)
     return parser
 
 
-def parse_config(cls: type[T], argv: Sequence[str] | None = None, **parser_kwargs) -> T:
-    """Parse ``argv`` into an instance of dataclass ``cls``."""
-    args = build_parser(cls, **parser_kwargs).parse_args(argv)
+def _to_config(cls: type[T], args: argparse.Namespace) -> T:
     values = {}
     for f in dataclasses.fields(cls):
         v = getattr(args, f.name)
@@ -84,13 +112,54 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, **parser_kwarg
     return cls(**values)
 
 
-def fill_unset(config: T, defaults: dict, **updates) -> T:
-    """A copy of dataclass ``config`` whose ``None`` fields take ``defaults``' values, then
-    ``updates``; tuple-typed values given as lists become tuples."""
-    values = {}
-    for f in dataclasses.fields(config):
-        v = getattr(config, f.name)
-        v = defaults.get(f.name) if v is None else v
-        values[f.name] = tuple(v) if isinstance(v, list) else v
-    values.update(updates)
-    return dataclasses.replace(config, **values)
+def parse_config(cls: type[T], argv: Sequence[str] | None = None, *,
+                 defaults_for: Callable[[Any], dict] | None = None,
+                 description: str | None = None) -> T:
+    """Parse ``argv`` into an instance of dataclass ``cls``.
+
+    ``defaults_for(partial_config)`` returns the preset's values for the env, preset, ... that
+    the command line chose (see the module docstring). ``--print-config`` prints the resulting
+    config as JSON and exits.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    defaults = {}
+    if defaults_for is not None:
+        first, _ = build_parser(cls, add_help=False).parse_known_args(argv)
+        defaults = defaults_for(_to_config(cls, first))
+    parser = build_parser(cls, description=description, defaults=defaults)
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the effective config (after the preset) as JSON and exit")
+    args = parser.parse_args(argv)
+    printing = args.__dict__.pop("print_config")
+    config = _to_config(cls, args)
+    if printing:
+        print(json.dumps(dataclasses.asdict(config), indent=2))
+        raise SystemExit(0)
+    return config
+
+
+def config_from_dict(cls: type[T], values: dict) -> T:
+    """Rebuild a config saved with ``dataclasses.asdict`` (lists back to tuples); a saved key the
+    class no longer has, or a field the saved config lacks, raises ``ValueError`` naming it."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown, missing = sorted(set(values) - names), sorted(names - set(values))
+    if unknown or missing:
+        raise ValueError(f"saved config does not match {cls.__name__}: unknown fields {unknown}, "
+                         f"missing fields {missing}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})
+
+
+class ConfigError(ValueError):
+    """A config that cannot run (a missing base checkpoint, sizes that do not fit, ...); the
+    recipes print it as one ``error:`` line (:func:`error_boundary`)."""
+
+
+@contextlib.contextmanager
+def error_boundary(*expected: type[BaseException]):
+    """Turn the package's own errors (``ConfigError`` and ``expected``) into argparse's one-line
+    ``error: ...`` and exit code 2; any other exception keeps its traceback."""
+    try:
+        yield
+    except (ConfigError, *expected) as error:
+        print(f"error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None

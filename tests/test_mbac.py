@@ -147,7 +147,7 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
         "updates"]
     assert after["counters"]["episodes"] > before["counters"]["episodes"]
     assert summary["random_return"] >= 0 and "eval_return" in summary
-    from mbac_dssm.agents.mbac import make_replay_buffer
+    from mbac_dssm.data import make_replay_buffer
     replay = make_replay_buffer(out / "replay", 150_000, 8)
     replay.loads(out / "replay")
     assert len(replay) == after["counters"]["decisions"]
@@ -161,35 +161,39 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
 
 def _tiny_state_base(tmp_path):
     """A 4-update pendulum-state sequence model (d_y 4, d_z 3) with ψ* and F at tmp_path/base."""
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import train_sequence_model as seq
+    from mbac_dssm.agents.presets import sequence_model_defaults, with_preset
     from mbac_dssm.data import collect_dataset
+    from mbac_dssm.recipes import train_sequence_model as seq
 
     data = tmp_path / "pend"
     collect_dataset("pendulum-state", episodes=6, steps=40, out=data, progress=False)
-    seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "base"),
-                        updates=4, d_y=4, d_z=3, batch_size=4, seq_len=8, val_every=100,
-                        fisher_batches=1, progress=False, threads=1))
+    seq.main(with_preset(seq.Config, sequence_model_defaults, env="pendulum-state", data=str(data),
+                         out=str(tmp_path / "base"), updates=4, d_y=4, d_z=3, batch_size=4,
+                         seq_len=8, val_every=100, fisher_batches=1, progress=False, threads=1))
 
 
 def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path):
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import pixel_pendulum_mbac as mbac
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.cli import ConfigError
+    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+
+    def config(**values):
+        return with_preset(mbac.Config, mbac_defaults, **values)
 
     _tiny_state_base(tmp_path)
     tiny = dict(init_steps=40, warmup_updates=2, traj_len=20, collect_every=2, eval_every=10_000,
                 eval_episodes=1, final_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8,
                 d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
-    donor = mbac.main(mbac.Config(env="pendulum-pixels", out=str(tmp_path / "donor"), **tiny))
+    donor = mbac.main(config(env="pendulum-pixels", out=str(tmp_path / "donor"), **tiny))
     assert donor["method"] == "scratch"
-    summary = mbac.main(mbac.Config(
+    summary = mbac.main(config(
         env="pendulum-pixels-heavy", method="bu", init_from=str(tmp_path / "base" / "checkpoint.pt"),
         agent_from=str(tmp_path / "donor" / "checkpoint.pt"), out=str(tmp_path / "bu"), **tiny))
     assert summary["method"] == "bu" and summary["env"] == "pendulum-pixels-heavy"
     ckpt = load_checkpoint(tmp_path / "bu" / "checkpoint.pt")
     assert "curriculum" in ckpt["model_trainer"]
-    with pytest.raises(SystemExit, match="needs --init-from"):
-        mbac.main(mbac.Config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
+    with pytest.raises(ConfigError, match="needs --init-from"):
+        mbac.main(config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
 
 
 def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
@@ -231,8 +235,7 @@ def test_bounded_reward_model_stays_in_range_and_fits_rewards_inside_it():
 
 
 def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(tmp_path):
-    sys.path.insert(0, str(ROOT / "recipes"))
-    import compare_mbac as compare
+    from mbac_dssm.recipes import compare_mbac as compare
 
     _tiny_state_base(tmp_path)
     tiny = ("--init-steps 40 --warmup-updates 2 --traj-len 20 --collect-every 2 --eval-every 80 "

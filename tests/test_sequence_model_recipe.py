@@ -15,8 +15,14 @@ from mbac_dssm.data import collect_dataset
 from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.objectives import REWO, DVBFLoss, world_model_param_groups
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
-import train_sequence_model as seq  # noqa: E402
+from mbac_dssm.agents.presets import sequence_model_defaults, with_preset  # noqa: E402
+from mbac_dssm.cli import ConfigError  # noqa: E402
+from mbac_dssm.recipes import train_sequence_model as seq  # noqa: E402
+
+
+def config(**values) -> seq.Config:
+    """The recipe's config for ``values``, the rest from the env's preset (as the CLI does)."""
+    return with_preset(seq.Config, sequence_model_defaults, **values)
 
 SMALL = dict(batch_size=8, seq_len=10, val_every=5, log_every=1, fisher_batches=1,
              progress=False, threads=1)
@@ -32,7 +38,7 @@ def tiny_state_data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def base_run(tiny_state_data, tmp_path_factory):
     out = tmp_path_factory.mktemp("r") / "base"
-    summary = seq.main(seq.Config(env="pendulum-state", data=str(tiny_state_data), out=str(out),
+    summary = seq.main(config(env="pendulum-state", data=str(tiny_state_data), out=str(out),
                                   updates=10, d_z=3, **SMALL))
     return out, summary
 
@@ -54,9 +60,9 @@ def test_recipe_writes_summary_checkpoint_fisher_and_pictures(base_run):
     assert list((out / "logs").rglob("*.csv"))  # TorchRL's CSV logger
     # draws in REWO's initial phase unless asked
     assert ckpt["config"]["initial_phase_means"] is False
-    assert not seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu")).initial_phase_means
-    assert seq.resolve(seq.Config(env="pendulum-pixels", preset="cpu",
-                                  initial_phase_means=True)).initial_phase_means
+    assert not config(env="pendulum-pixels", preset="cpu").initial_phase_means
+    assert config(env="pendulum-pixels", preset="cpu", initial_phase_means=True
+                  ).initial_phase_means
 
 
 def test_transfer_with_other_latent_sizes_stops_before_training_naming_them(base_run, tmp_path):
@@ -64,7 +70,7 @@ def test_transfer_with_other_latent_sizes_stops_before_training_naming_them(base
     cart = tmp_path / "cart"
     collect_dataset("cartpole-state", episodes=4, steps=40, out=cart, progress=False)
     with pytest.raises(TransferMismatchError, match="d_z: base 3 vs target 4"):
-        seq.main(seq.Config(env="cartpole-state", data=str(cart), out=str(tmp_path / "t"),
+        seq.main(config(env="cartpole-state", data=str(cart), out=str(tmp_path / "t"),
                             updates=5, d_z=4, method="bu", init_from=str(out / "checkpoint.pt"),
                             **SMALL))
     assert not (tmp_path / "t" / "checkpoint.pt").exists()
@@ -74,7 +80,7 @@ def test_bu_transfer_loads_psi_and_keeps_it_close(base_run, tmp_path):
     out, _ = base_run
     cart = tmp_path / "cart"
     collect_dataset("cartpole-state", episodes=4, steps=40, out=cart, progress=False)
-    summary = seq.main(seq.Config(env="cartpole-state", data=str(cart), out=str(tmp_path / "t"),
+    summary = seq.main(config(env="cartpole-state", data=str(cart), out=str(tmp_path / "t"),
                                   updates=6, d_z=3, method="bu",
                                   init_from=str(out / "checkpoint.pt"), **SMALL))
     assert summary["method"] == "bu"
@@ -87,10 +93,11 @@ def test_bu_transfer_loads_psi_and_keeps_it_close(base_run, tmp_path):
 
 
 def test_method_without_base_and_unknown_env_are_refused(tmp_path):
-    with pytest.raises(SystemExit, match="needs --init-from"):
-        seq.main(seq.Config(env="pendulum-state", method="pt", out=str(tmp_path)))
-    with pytest.raises(SystemExit, match="unknown --env"):
-        seq.main(seq.Config(env="acrobot", out=str(tmp_path)))
+    with pytest.raises(ConfigError, match="needs --init-from"):
+        seq.main(config(env="pendulum-state", method="pt", out=str(tmp_path)))
+    with pytest.raises(SystemExit) as stop:  # the parser knows the choices
+        seq.cli(["--env", "acrobot", "--out", str(tmp_path)])
+    assert stop.value.code == 2
 
 
 def test_a_nan_loss_stops_training_with_a_message_and_leaves_weights_alone():
@@ -111,7 +118,7 @@ def test_pendulum_state_model_learns_the_hidden_velocity_in_two_minutes(tmp_path
     and open-loop prediction must beat the naive predictor clearly."""
     data = tmp_path / "pend"
     collect_dataset("pendulum-state", episodes=300, steps=50, out=data, seed=0, progress=False)
-    summary = seq.main(seq.Config(env="pendulum-state", data=str(data), out=str(tmp_path / "r"),
+    summary = seq.main(config(env="pendulum-state", data=str(data), out=str(tmp_path / "r"),
                                   updates=1500, minutes=2.0, batch_size=32, seq_len=32,
                                   val_every=10_000, log_every=100, fisher_batches=1,
                                   progress=False, ma_rate=0.95))
@@ -120,7 +127,7 @@ def test_pendulum_state_model_learns_the_hidden_velocity_in_two_minutes(tmp_path
 
 
 def test_compare_transfer_runs_three_methods_on_one_dataset_and_reports(base_run, tmp_path):
-    import compare_transfer as compare
+    from mbac_dssm.recipes import compare_transfer as compare
 
     out, _ = base_run
     cart = tmp_path / "cart"

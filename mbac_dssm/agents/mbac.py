@@ -1,24 +1,140 @@
-"""Model-based actor-critic parts (Algorithm 1): the agent, replay on disk, evaluation, video."""
+"""Model-based actor-critic (Algorithm 1, Table B.3): the config and the agent that runs it.
+
+:class:`MBACAgent` holds one run: the envs (collection, random warm-up, evaluation), the world
+model with its trainer (REWO, the curriculum for ``bu``, the reward model), the actor-critic with
+its trainer, the replay buffer on disk, and the acting policies (the DVBF filter runs inside the
+policy). Its methods are the lines of Algorithm 1; a recipe strings them together::
+
+    agent = MBACAgent(MBACConfig(env="pendulum-state", preset="cpu", out="runs/x"))
+    agent.collect_warmup()                          # random warm-up data
+    while agent.updates < cfg.warmup_updates:       # world-model warm-up
+        agent.update(train_agent=False)
+    for trajectory in agent.collector():            # lines 4-5: act in the real env
+        for _ in range(cfg.collect_every):          # lines 6-11: learn
+            agent.update(train_agent=True)
+        agent.add_trajectory(trajectory)
+
+Every value it uses is a field of :class:`MBACConfig`; ``checkpoint.pt`` and ``config.json``
+carry the config, and :meth:`MBACAgent.resume` rebuilds a run from its folder alone.
+"""
 from __future__ import annotations
 
+import dataclasses
+import json
+import time
 from pathlib import Path
+from typing import Literal
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
-from torchrl.envs import EnvBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 
-from mbac_dssm.data.dataset import TRAJ_KEY
+from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
+from mbac_dssm.agents.checkpoint import load_checkpoint, save_checkpoint
+from mbac_dssm.agents.imagined_env import LatentImaginationEnv
+from mbac_dssm.agents.online_filter import acting_env, acting_policy
+from mbac_dssm.agents.presets import resolve_machine
+from mbac_dssm.agents.world_model_training import (WorldModelTrainingConfig,
+                                                   build_world_model_training,
+                                                   transfer_payload_of)
+from mbac_dssm.cli import ConfigError, config_from_dict
+from mbac_dssm.data import episode_to_steps, make_replay_buffer, obs_key_for, replay_loader
+from mbac_dssm.envs import get_task, make_env, standard_episode_steps
+from mbac_dssm.envs.policies import UniformRandomPolicy
+from mbac_dssm.evaluation.rollouts import evaluate_policy
 from mbac_dssm.modules.agent import make_actor, make_critic, make_reward_module
+from mbac_dssm.objectives.actor_critic import ImaginedActorCriticLoss
+from mbac_dssm.objectives.reward import RewardModelLoss
+
+
+@dataclasses.dataclass
+class MBACConfig(WorldModelTrainingConfig):
+    """Algorithm 1's values (Table B.3) on top of the world model's. Defaults: the pixel
+    pendulum's cpu preset; the command line takes the chosen ``--env`` / ``--preset``'s."""
+
+    conv_precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    """frame convolutions: float32, bfloat16 (autocast; weights and losses stay float32), or
+    auto: bfloat16 on a CPU with native AVX-512 BF16 (more updates in the same minutes),
+    float32 elsewhere"""
+    agent_from: str | None = None
+    """MBAC checkpoint whose actor and critic are loaded (the -Agent runs of Figure 5.9)"""
+    out: str | None = None
+    """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
+    env_steps: int = 60_000
+    """env steps (control steps = decisions x action repeat) to train for"""
+    minutes: float = 20.0
+    """stop collecting after this many minutes, then evaluate and write the summary (0: no
+    limit)"""
+    action_repeat: int = 4
+    """control steps per decision"""
+    traj_len: int = 100
+    """decisions per collected trajectory (Table B.3: 200)"""
+    collect_every: int = 100
+    """updates between collected trajectories (Table B.3: 200)"""
+    init_steps: int = 10_000
+    """decisions of uniform-random warm-up data (Table B.3: 4000; §5.2: 50 x 200)"""
+    warmup_reset: Literal["random", "swingup"] = "random"
+    """start state of the warm-up trajectories: random (uniform angle and velocity, the data
+    collection of §4.1.2) or swingup (DMC's start); the agent always acts from DMC's start"""
+    warmup_updates: int = 1500
+    """world-model-only updates before the actor-critic starts (Table B.3: 40000)"""
+    buffer_size: int = 150_000
+    """replay capacity in decisions (Table B.3: 150000)"""
+    lr_model: float = 5e-4
+    """sequence-model (and reward-model) Adam learning rate (Table B.3)"""
+    lr_actor: float = 1e-4
+    """policy Adam learning rate (Table B.3)"""
+    lr_critic: float = 3e-4
+    """critic Adam learning rate (Table B.3)"""
+    ac_grad_clip: float = 100.0
+    """max gradient norm of the actor and of the critic (0: none)"""
+    reward_hidden: tuple[int, ...] = (256, 256)
+    """reward model r(z,u) widths (Table B.3)"""
+    actor_hidden: tuple[int, ...] = (128, 128)
+    """actor π(u|z) widths (Table B.3)"""
+    critic_hidden: tuple[int, ...] = (256, 256)
+    """critic V(z) widths (Table B.3)"""
+    horizon: int = 15
+    """imagination horizon H"""
+    imagine_starts: int = 256
+    """posterior latents of the batch that start imagined rollouts (0: all B x T)"""
+    gamma: float = 0.99
+    """discount per decision"""
+    lmbda: float = 0.95
+    """λ of the λ-returns"""
+    reward_balance: bool = True
+    """weigh rewarded and unrewarded steps equally in the reward model's loss (sparse reward)"""
+    reward_bound: bool = True
+    """squash the reward model into the env's range, [0, action repeat] per decision (DMC
+    rewards are in [0, 1] per control step); off: an unbounded regression"""
+    entropy_coef: float = 1e-3
+    """η of the actor's entropy bonus (keeps exploring while the sparse reward is unseen)"""
+    target_tau: float = 0.01
+    """Polyak rate of the target critic"""
+    expl_noise: float = 0.3
+    """std of the Gaussian noise added to the sampled action while collecting"""
+    eval_every: int = 8000
+    """env steps between evaluations"""
+    eval_episodes: int = 3
+    """episodes per evaluation (deterministic policy)"""
+    final_episodes: int = 10
+    """episodes of the final evaluation, for the agent and for the random policy (DMC's
+    swing-up starts at a uniformly random angle, so a few episodes are noisy)"""
+    checkpoint_every: int = 1000
+    """updates between checkpoints"""
+    fisher_batches: int = 4
+    """replayed batches for the final Fisher of ψ (what a later transfer from this run uses)"""
+
+    def __post_init__(self):
+        if self.out is None:
+            self.out = f"runs/mbac-{self.env}-{self.method}-s{self.seed}"
 
 
 class LatentAgent(nn.Module):
-    """Reward model, actor and critic over the latent state (Table B.3 sizes); the reward
-    model is bounded to ``reward_range`` when given (see :class:`~mbac_dssm.modules.agent.
-    RewardModel`)."""
+    """Reward model, actor and critic over the latent state (Table B.3 sizes by default); the
+    reward model is bounded to ``reward_range`` when given (see
+    :class:`~mbac_dssm.modules.agent.RewardModel`)."""
 
     def __init__(self, d_z: int, action_spec, *, reward_hidden=(256, 256),
                  actor_hidden=(128, 128), critic_hidden=(256, 256),
@@ -31,85 +147,231 @@ class LatentAgent(nn.Module):
         self.critic = make_critic(d_z, critic_hidden)
 
 
-def make_replay_buffer(folder: str | Path, capacity: int, seq_len: int) -> ReplayBuffer:
-    """A TorchRL replay buffer memory-mapped under ``folder/storage``, sampling ``seq_len``
-    windows inside one trajectory (``"episode"`` key). Dump it with ``buffer.dumps(folder)``."""
-    storage = LazyMemmapStorage(capacity, scratch_dir=Path(folder) / "storage", existsok=True)
-    sampler = SliceSampler(slice_len=seq_len, traj_key=TRAJ_KEY, strict_length=True)
-    return ReplayBuffer(storage=storage, sampler=sampler)
+class MBACAgent:
+    """One MBAC run built from its config (a fresh run, or :meth:`resume` from its folder).
 
-
-def sample_windows(buffer: ReplayBuffer, batch_size: int, seq_len: int,
-                   device: str | torch.device) -> TensorDictBase:
-    """``[B, T]`` windows from a buffer built by :func:`make_replay_buffer`."""
-    return buffer.sample(batch_size * seq_len).reshape(batch_size, seq_len).to(device)
-
-
-@torch.no_grad()
-def evaluate_policy(env: EnvBase, policy, *, episodes: int, max_steps: int,
-                    deterministic: bool = True) -> dict:
-    """Mean and spread of the undiscounted return over ``episodes`` episodes of ``max_steps``."""
-    returns = []
-    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    with set_exploration_type(mode):
-        for _ in range(episodes):
-            td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
-            returns.append(float(td["next", "reward"].sum()))
-    return {"mean": float(np.mean(returns)), "std": float(np.std(returns)),
-            "returns": returns}
-
-
-@torch.no_grad()
-def rollout_video(env: EnvBase, policy, world_model, obs_key: str, out: str | Path, *,
-                  max_steps: int, fps: int = 20, reward_scale: float = 1.0) -> Path:
-    """A GIF of one deterministic episode: real frame | the model's reconstruction of ``z``.
-
-    State tasks are drawn as a stick figure of the observed and reconstructed pendulum (or
-    pole) from their cos / sin entries. A green bar at the bottom shows the step's reward
-    divided by ``reward_scale`` (the largest reward of a decision, e.g. the action repeat).
+    Attributes a user may drive directly: ``world_model`` (the DVBF), ``agent`` (reward model,
+    actor, critic), ``model_trainer``, ``ac_trainer``, ``imagined`` (the imagined TorchRL env),
+    ``replay`` (TorchRL replay buffer on disk) and ``loader`` (its ``[B, T]`` windows),
+    ``policy`` / ``explore_policy`` (filter + actor, deterministic / with noise) and
+    ``acting_env`` (the real env carrying the filter's state).
     """
-    import imageio
 
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
-    recon = world_model.decode(td["z"])
-    if obs_key == "pixels":
-        real = td["pixels"].permute(0, 2, 3, 1).numpy()
-        fake = (recon.clamp(0, 1) * 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
-        scale = 4
-    else:
-        real = np.stack([_stick(o) for o in td["observation"].numpy()])
-        fake = np.stack([_stick(o) for o in recon.numpy()])
-        scale = 1
-    gap = np.full((real.shape[0], real.shape[1], 2, 3), 255, np.uint8)
-    frames = np.concatenate([real, gap, fake], axis=2)
-    frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
-    rewards = td["next", "reward"].squeeze(-1).numpy() / reward_scale
-    frames = [_reward_bar(f, r) for f, r in zip(frames, rewards)]
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(out, frames, duration=1000 / fps, loop=0)
-    return out
+    def __init__(self, cfg: MBACConfig):
+        self.cfg = cfg = resolve_machine(cfg)
+        self.out = Path(cfg.out)
+        spec = get_task(cfg.env)
+        self.obs_key = obs_key_for(spec.pixels)
+        self.env = self._make_env(cfg.seed, cfg.traj_len)
+        self.warmup_env = self._make_env(cfg.seed + 500, cfg.traj_len,
+                                         reset_mode=cfg.warmup_reset)
+        self.eval_len = standard_episode_steps(cfg.action_repeat)
+        action_spec = self.env.action_spec
+        reward_range = (0.0, float(cfg.action_repeat)) if cfg.reward_bound else None
+        self.agent = LatentAgent(cfg.d_z, action_spec, reward_hidden=cfg.reward_hidden,
+                                 actor_hidden=cfg.actor_hidden, critic_hidden=cfg.critic_hidden,
+                                 reward_range=reward_range).to(cfg.device)
+        if cfg.agent_from:
+            self._load_actor_critic(load_checkpoint(cfg.agent_from))
+        self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
+        reward_group = {"params": list(self.agent.reward_model.parameters()), "name": "reward",
+                        "base_lr": cfg.lr_model, "lr": cfg.lr_model}
+        obs_shape = tuple(self.env.observation_spec[self.obs_key].shape)
+        wm = build_world_model_training(cfg, obs_shape, action_spec.shape[-1], self.obs_key,
+                                        extra_losses=[self.reward_loss],
+                                        extra_param_groups=[reward_group])
+        self.world_model, self.model_trainer = wm.world_model, wm.trainer
+        self.rewo = wm.loss.rewo
+        self.imagined = LatentImaginationEnv(self.world_model, self.agent.reward_model,
+                                             device=cfg.device)
+        ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
+                                          horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
+                                          entropy_coef=cfg.entropy_coef)
+        self.ac_trainer = ActorCriticTrainer(ac_loss, lr_actor=cfg.lr_actor,
+                                             lr_critic=cfg.lr_critic,
+                                             grad_clip=cfg.ac_grad_clip,
+                                             target_tau=cfg.target_tau)
+        # acting: the filter runs inside the policy, its state inside the TensorDict
+        from torchrl.modules import AdditiveGaussianModule
+
+        noise = (AdditiveGaussianModule(action_spec, sigma_init=cfg.expl_noise,
+                                        sigma_end=cfg.expl_noise, annealing_num_steps=1)
+                 if cfg.expl_noise > 0 else None)
+        self.acting_env = acting_env(self.env, self.world_model)
+        self.explore_policy = acting_policy(self.world_model, self.agent.actor, self.obs_key,
+                                            noise)
+        self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
+        self.eval_env = acting_env(self._make_env(cfg.seed + 1000, self.eval_len),
+                                   self.world_model)
+        self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
+        self.replay = make_replay_buffer(self.out / "replay", cfg.buffer_size, cfg.seq_len)
+        self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
+        self.counters = {"updates": 0, "decisions": 0, "episodes": 0, "wall_s": 0.0}
+        self.evals: list[dict] = []
+        self.history: list[dict] = []
+
+    def _make_env(self, seed: int, steps: int, **kwargs):
+        return make_env(self.cfg.env, action_repeat=self.cfg.action_repeat, max_steps=steps,
+                        seed=seed, **kwargs)
+
+    def _load_actor_critic(self, ckpt: dict) -> None:
+        state = ckpt.get("agent")
+        if state is None:
+            raise ConfigError(f"--agent-from {self.cfg.agent_from} is not an MBAC checkpoint (it "
+                              f"has no 'agent')")
+        own = self.agent.state_dict()
+        keep = {k: v for k, v in state.items() if k.startswith(("actor.", "critic."))}
+        bad = [k for k, v in keep.items() if k not in own or own[k].shape != v.shape]
+        if bad:
+            raise ConfigError(f"--agent-from does not fit this agent ({bad[:3]}...): the latent "
+                             f"size d_z and the actor / critic widths must match")
+        self.agent.load_state_dict(keep, strict=False)
+
+    # -- counters ------------------------------------------------------------------------------
+    @property
+    def updates(self) -> int:
+        return self.counters["updates"]
+
+    @property
+    def env_steps(self) -> int:
+        """Control steps collected so far (decisions x action repeat)."""
+        return self.counters["decisions"] * self.cfg.action_repeat
+
+    # -- Algorithm 1 ---------------------------------------------------------------------------
+    def collect_warmup(self, on_trajectory=None) -> None:
+        """Uniformly random trajectories until the replay holds ``init_steps`` decisions."""
+        cfg = self.cfg
+        while self.counters["decisions"] < cfg.init_steps:
+            self.add_trajectory(self.warmup_env.rollout(cfg.traj_len, policy=self.random_policy,
+                                                        break_when_any_done=False))
+            if on_trajectory is not None:
+                on_trajectory()
+
+    def collector(self):
+        """TorchRL's :class:`~torchrl.collectors.Collector`: one ``traj_len`` trajectory of the
+        exploring policy per iteration (lines 4-5), from DMC's start state."""
+        from torchrl.collectors import Collector
+
+        return Collector(self.acting_env, self.explore_policy,
+                         frames_per_batch=self.cfg.traj_len, total_frames=-1,
+                         reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM)
+
+    def add_trajectory(self, rollout: TensorDictBase) -> None:
+        """Store one collected trajectory in the replay buffer."""
+        steps = episode_to_steps(rollout.cpu(), self.obs_key, self.counters["episodes"])
+        self.replay.extend(steps)
+        self.counters["episodes"] += 1
+        self.counters["decisions"] += rollout.shape[0]
+
+    def imagination_starts(self, batch: TensorDictBase) -> TensorDictBase:
+        """The posterior latents of a trained-on batch (flattened), ``imagine_starts`` of them."""
+        starts = batch.get("posterior").reshape(-1)
+        n = self.cfg.imagine_starts
+        if n and n < starts.shape[0]:
+            starts = starts[torch.randperm(starts.shape[0], device=starts.device)[:n]]
+        return starts
+
+    def update(self, train_agent: bool = True) -> dict[str, float]:
+        """Line 6 (model learning) and, with ``train_agent``, lines 7-10 (policy and critic
+        learning in imagination from the batch's posterior latents)."""
+        batch = self.loader.sample()
+        logs = self.model_trainer.step(batch)
+        if train_agent:
+            logs.update(self.ac_trainer.step(self.imagination_starts(batch)))
+        self.counters["updates"] += 1
+        return logs
+
+    def evaluate(self, episodes: int | None = None) -> dict:
+        """Deterministic episodes from DMC's start: the training length and the standard
+        1000-control-step episode."""
+        cfg = self.cfg
+        episodes = episodes or cfg.eval_episodes
+        short = evaluate_policy(self.eval_env, self.policy, episodes=episodes,
+                                max_steps=cfg.traj_len)
+        standard = evaluate_policy(self.eval_env, self.policy, episodes=episodes,
+                                   max_steps=self.eval_len)
+        row = {"env_steps": self.env_steps, "updates": self.updates,
+               "return_train_len": short["mean"], "return_standard": standard["mean"],
+               "return_standard_std": standard["std"], "wall_s": self.counters["wall_s"]}
+        self.evals.append(row)
+        return row
+
+    def evaluate_random(self, episodes: int) -> dict:
+        """The uniform-random policy on the same evaluation env (the floor to beat)."""
+        policy = UniformRandomPolicy(self.env.action_spec, seed=self.cfg.seed + 7)
+        return evaluate_policy(self.eval_env, policy, episodes=episodes, max_steps=self.eval_len,
+                               deterministic=False)
+
+    def transfer_payload(self) -> dict:
+        """ψ* and the Fisher on replayed windows: what a later ``pt`` / ``bu`` run reads."""
+        return transfer_payload_of(self.world_model, self.loader, self.obs_key,
+                                   self.cfg.fisher_batches)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything but the replay's contents (dumped beside it by :meth:`save`)."""
+        return {"world_model": self.world_model.state_dict(),
+                "world_model_config": self.world_model.config.as_dict(),
+                "agent": self.agent.state_dict(), "ac_trainer": self.ac_trainer.state_dict(),
+                "model_trainer": self.model_trainer.state_dict(),
+                "counters": dict(self.counters), "evals": self.evals, "history": self.history,
+                "config": dataclasses.asdict(self.cfg), "env": self.cfg.env,
+                "obs_key": self.obs_key, "replay_len": len(self.replay),
+                "torch_rng": torch.get_rng_state()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.world_model.load_state_dict(state["world_model"])
+        self.agent.load_state_dict(state["agent"])
+        self.ac_trainer.load_state_dict(state["ac_trainer"])
+        self.model_trainer.load_state_dict(state["model_trainer"])
+        self.counters.update(state["counters"])
+        self.evals, self.history = list(state["evals"]), list(state["history"])
+        torch.set_rng_state(state["torch_rng"])
+
+    def save(self, extra: dict | None = None) -> None:
+        """Replay, then the checkpoint (atomic), then ``config.json``."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.replay.dumps(self.out / "replay")
+        save_checkpoint({**self.state_dict(), **(extra or {})}, self.out / "checkpoint.pt")
+        (self.out / "config.json").write_text(json.dumps(dataclasses.asdict(self.cfg), indent=2))
+
+    @classmethod
+    def resume(cls, folder: str | Path, **overrides) -> "MBACAgent":
+        """The run in ``folder`` as of its last checkpoint, built from its saved config (with
+        ``overrides``, e.g. ``env_steps`` and ``minutes`` to extend it)."""
+        ckpt = load_checkpoint(Path(folder) / "checkpoint.pt")
+        saved = {**ckpt["config"], **overrides, "out": str(folder)}
+        agent = cls(config_from_dict(MBACConfig, saved))
+        agent.load_state_dict(ckpt)
+        agent.replay.loads(Path(folder) / "replay")
+        if len(agent.replay) != ckpt["replay_len"]:
+            raise ConfigError(f"{folder}/replay holds {len(agent.replay)} steps, the checkpoint "
+                             f"{ckpt['replay_len']}: the replay does not belong to this "
+                             f"checkpoint")
+        return agent
 
 
-def _stick(obs: np.ndarray, size: int = 96) -> np.ndarray:
-    """A pole drawn from ``[cos, sin]`` (pendulum) or ``[x, sin, cos]`` (cart-pole)."""
-    img = np.full((size, size, 3), 235, np.uint8)
-    if obs.shape[0] == 2:
-        cos, sin, x = obs[0], obs[1], 0.0
-    else:
-        x, sin, cos = obs[0], obs[1], obs[2]
-    norm = max(1e-6, float(np.hypot(cos, sin)))
-    cx, cy = size / 2 + x * size / 5, size / 2
-    for s in np.linspace(0, 0.4 * size, 60):
-        px, py = int(cx + s * sin / norm), int(cy - s * cos / norm)
-        if 0 <= px < size and 0 <= py < size:
-            img[max(0, py - 1):py + 2, max(0, px - 1):px + 2] = (200, 110, 40)
-    return img
+class Clock:
+    """Wall time of a run across resumes (``counters["wall_s"]`` carries what came before)."""
+
+    def __init__(self, already: float = 0.0):
+        self.start = time.perf_counter() - already
+
+    def __call__(self) -> float:
+        return time.perf_counter() - self.start
 
 
-def _reward_bar(frame: np.ndarray, reward: float) -> np.ndarray:
-    frame = frame.copy()
-    width = int(np.clip(reward, 0, 1) * frame.shape[1])
-    frame[-3:, :width] = (40, 180, 60)
-    return frame
+def summary_of(agent: MBACAgent, final: dict, random: dict) -> dict:
+    """The run's ``summary.json``: the final return beside the random policy's."""
+    cfg = agent.cfg
+    return {
+        "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
+        "eval_return": final["return_standard"], "eval_return_std": final["return_standard_std"],
+        "eval_return_train_len": final["return_train_len"], "random_return": random["mean"],
+        "random_return_std": random["std"], "env_steps": agent.env_steps,
+        "decisions": agent.counters["decisions"], "updates": agent.updates,
+        "wall_s": round(agent.counters["wall_s"], 1),
+        "initial_phase_ended_at": int(agent.rewo.switched_at),
+        "init_from": cfg.init_from, "agent_from": cfg.agent_from,
+        "standard_episode_env_steps": agent.eval_len * cfg.action_repeat,
+    }

@@ -1,9 +1,13 @@
-"""Per-task defaults of sequence-model training: the thesis' tables (``full``) and CPU-sized runs.
+"""Presets: complete sets of values for the recipes' configs, per task and machine size.
 
-``full`` follows Tables B.1 (cart-pole) and B.2 (pixel pendulum) of the thesis; the state pendulum
-has no table there and uses cart-pole's settings with longer windows. ``cpu`` keeps the method
-and shrinks batch, windows, data and (for pixels) the conv channels so that a run finishes in
-minutes on two cores. Any field can be overridden from the command line.
+``full`` follows the thesis' tables (B.1 cart-pole, B.2 pixel pendulum, B.3 MBAC); the state
+pendulum has no sequence-model table there and uses cart-pole's settings with longer windows.
+``cpu`` keeps the method and shrinks batch, windows, data and (for pixels) the conv channels so
+that a run finishes in minutes on two cores; every change is listed in docs/method.md.
+
+A preset is read by the recipes' command lines (:func:`mbac_dssm.cli.parse_config`): its values
+become the flags' defaults, so ``--help`` and ``--print-config`` show them for the chosen
+``--env`` and ``--preset``. :func:`with_preset` does the same for configs built in Python.
 
 Units: ``zeta_rec`` is a threshold on the reconstruction NLL in nats per time step under
 ``p(x | y) = N(x; decoder(y), obs_scale² I)`` summed over the observation's entries
@@ -12,11 +16,20 @@ the SSE over the frame's 3·H·W entries in [0, 1].
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Any, TypeVar
+
+import torch
+
+from mbac_dssm.modules.networks import resolve_conv_precision
+
+T = TypeVar("T")
 
 PIXEL_OBS_SCALE = 1.0 / math.sqrt(2.0 * math.pi)
 PRESETS: tuple[str, ...] = ("cpu", "full")
 
+# -- sequence models (Algorithm 2; Tables B.1, B.2) ----------------------------------------------
 _STATE_PENDULUM = dict(d_y=8, d_z=4, obs_scale=0.1, zeta_rec=-2.5, lambda_rec_init=10.0,
                        nu_rec=1.0, lambda_bu_init=5.0, nu_bu=100.0, zeta_bu=0.001)
 _CARTPOLE = dict(d_y=8, d_z=4, obs_scale=0.1, zeta_rec=-2.0, lambda_rec_init=10.0, nu_rec=1.0,
@@ -43,6 +56,38 @@ SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "full")] = SEQUENCE_MODEL_PRESE
 SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "cpu")] = SEQUENCE_MODEL_PRESETS[
     ("pendulum-pixels", "cpu")]
 
+# -- model-based actor-critic (Algorithm 1; Table B.3) -------------------------------------------
+# Warm-up data: §5.2 says 50 random trajectories of 200 steps (10,000 decisions), Table B.3 says
+# 4,000 steps; the full preset takes §5.2's figure. The swing-up reward is sparse (1 within 8° of
+# upright): in random data about 0.3 % of the decisions are rewarded.
+# d_y and d_z are equal on the state and pixel tasks of one preset, so that a state agent's ψ
+# transfers to the pixel agents (the main job's curriculum).
+_MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, seq_len=32,
+                  traj_len=200, collect_every=200, init_steps=10_000, warmup_updates=40_000,
+                  env_steps=500_000, eval_every=20_000, imagine_starts=0, minutes=0.0)
+MBAC_PRESETS: dict[tuple[str, str], dict] = {
+    ("pendulum-pixels", "full"): _MBAC_FULL,
+    ("pendulum-pixels", "cpu"): dict(d_y=16, d_z=6, conv_channels=(16, 32, 64), batch_size=16,
+                                     seq_len=32, traj_len=100, collect_every=100,
+                                     init_steps=10_000, warmup_updates=1500, env_steps=60_000,
+                                     eval_every=8000, imagine_starts=256, minutes=20.0),
+    ("pendulum-state", "full"): dict(d_y=32, d_z=8, batch_size=128, seq_len=32, traj_len=200,
+                                     collect_every=200, init_steps=10_000, warmup_updates=10_000,
+                                     env_steps=100_000, eval_every=10_000, imagine_starts=0,
+                                     minutes=0.0),
+    ("pendulum-state", "cpu"): dict(d_y=16, d_z=6, batch_size=64, seq_len=32, traj_len=200,
+                                    collect_every=100, init_steps=10_000, warmup_updates=3000,
+                                    env_steps=100_000, eval_every=10_000, imagine_starts=256,
+                                    minutes=0.0),
+}
+MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
+MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]
+
+
+def default_device() -> str:
+    """``cuda`` when a GPU is visible, else ``cpu``."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
 
 def default_preset(device: str) -> str:
     """``full`` on a GPU, ``cpu`` otherwise."""
@@ -59,35 +104,47 @@ def _lookup(table: dict, env: str, preset: str, what: str) -> dict:
 
 
 def sequence_model_preset(env: str, preset: str) -> dict:
-    """The sequence-model defaults for ``env`` under ``preset``."""
+    """The sequence-model values for ``env`` under ``preset``."""
     return _lookup(SEQUENCE_MODEL_PRESETS, env, preset, "sequence-model")
 
 
-# -- model-based actor-critic (Table B.3) --------------------------------------------------------
-# Warm-up data: §5.2 says 50 random trajectories of 200 steps (10,000 decisions), Table B.3 says
-# 4,000 steps; we take §5.2's figure. The swing-up reward is sparse (1 within 8° of upright): in
-# random data about 0.3 % of the decisions are rewarded, and with 4,000 decisions the reward
-# model saw 3 of them (runs/old-mbac-state-a).
-_MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, seq_len=32,
-                  traj_len=200, collect_every=200, init_steps=10_000, warmup_updates=40_000,
-                  env_steps=500_000, eval_every=20_000)
-MBAC_PRESETS: dict[tuple[str, str], dict] = {
-    ("pendulum-pixels", "full"): _MBAC_FULL,
-    ("pendulum-pixels", "cpu"): dict(d_y=16, d_z=6, conv_channels=(16, 32, 64), batch_size=16,
-                                     seq_len=32, traj_len=100, collect_every=100,
-                                     init_steps=10_000, warmup_updates=1500, env_steps=60_000,
-                                     eval_every=8000, imagine_starts=256, minutes=20.0),
-    ("pendulum-state", "full"): dict(d_y=8, d_z=4, batch_size=128, seq_len=32, traj_len=200,
-                                     collect_every=200, init_steps=10_000, warmup_updates=10_000,
-                                     env_steps=100_000, eval_every=10_000),
-    ("pendulum-state", "cpu"): dict(d_y=8, d_z=4, batch_size=64, seq_len=32, traj_len=200,
-                                    collect_every=100, init_steps=10_000, warmup_updates=3000,
-                                    env_steps=100_000, eval_every=10_000, imagine_starts=256),
-}
-MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
-MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]
-
-
 def mbac_preset(env: str, preset: str) -> dict:
-    """The MBAC loop's defaults for ``env`` under ``preset`` (on top of the sequence model's)."""
-    return _lookup(MBAC_PRESETS, env, preset, "MBAC")
+    """The MBAC values for ``env`` under ``preset`` (the sequence model's, then the loop's)."""
+    values = sequence_model_preset(env, preset)
+    values.pop("episodes"), values.pop("steps")
+    return {**values, **_lookup(MBAC_PRESETS, env, preset, "MBAC")}
+
+
+def _machine(partial) -> dict[str, Any]:
+    """``device``, ``preset`` and ``conv_precision`` with ``"auto"`` resolved for this machine."""
+    device = default_device() if partial.device == "auto" else partial.device
+    preset = default_preset(device) if partial.preset == "auto" else partial.preset
+    conv = resolve_conv_precision(partial.conv_precision, device)
+    return dict(device=device, preset=preset, conv_precision=conv)
+
+
+def resolve_machine(cfg: T) -> T:
+    """``cfg`` with ``"auto"`` device, preset and conv precision resolved for this machine (the
+    other fields untouched)."""
+    return dataclasses.replace(cfg, **_machine(cfg))
+
+
+def sequence_model_defaults(partial) -> dict[str, Any]:
+    """Defaults of the sequence-model recipe for the env / preset / device ``partial`` chose."""
+    machine = _machine(partial)
+    return {**sequence_model_preset(partial.env, machine["preset"]), **machine}
+
+
+def mbac_defaults(partial) -> dict[str, Any]:
+    """Defaults of the MBAC recipes for the env / preset / device ``partial`` chose."""
+    machine = _machine(partial)
+    return {**mbac_preset(partial.env, machine["preset"]), **machine}
+
+
+def with_preset(cls: type[T], defaults_for, **values) -> T:
+    """A ``cls`` config with the preset's values, then ``values`` (what the command line does for
+    the flags it was given)."""
+    partial = cls(**values)
+    preset = {k: v for k, v in defaults_for(partial).items() if k not in values
+              or values[k] == "auto"}
+    return dataclasses.replace(partial, **preset)

@@ -1,4 +1,5 @@
-"""Moving ψ between tasks: compatibility checks, loading, the Fisher of a trained world model."""
+"""Moving ψ between tasks: compatibility checks, loading ψ, the payload a base checkpoint carries
+(the Fisher itself is :func:`mbac_dssm.objectives.world_model_fisher`)."""
 from __future__ import annotations
 
 from typing import Any, Mapping
@@ -6,7 +7,6 @@ from typing import Any, Mapping
 import torch
 
 from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
-from mbac_dssm.objectives.curriculum import diagonal_fisher
 
 TRANSFER_FIELDS = ("d_y", "d_z", "action_dim", "k_init", "z_hidden", "transition_hidden",
                    "init_hidden")
@@ -51,29 +51,6 @@ def load_psi(world_model: MultiLevelDVBF, state_dict: Mapping[str, torch.Tensor]
                                             f"target {tuple(own[n].shape)}")
             own[n].copy_(state_dict[n])
     return names
-
-
-def negative_elbo(world_model: MultiLevelDVBF, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    """``rec + kl_z + kl_y`` (nats per step) of a batch: the loss the Fisher is taken of."""
-    terms = world_model.elbo_terms(x, u)
-    return terms.rec + terms.kl_z + terms.kl_y
-
-
-def world_model_fisher(world_model: MultiLevelDVBF, loader, obs_key: str, batches: int
-                       ) -> dict[str, torch.Tensor]:
-    """Diagonal empirical Fisher of ψ on ``batches`` batches of base-task windows (§3.2.1)."""
-    def data():
-        for _ in range(batches):
-            b = loader.sample()
-            yield b.get(obs_key), b.get("action")
-
-    was_training = world_model.training
-    world_model.eval()
-    try:
-        return diagonal_fisher(world_model, negative_elbo, data(),
-                               [n for n, _ in world_model.psi_named_parameters()])
-    finally:
-        world_model.train(was_training)
 
 
 def transfer_payload(world_model: MultiLevelDVBF, fisher: Mapping[str, torch.Tensor]

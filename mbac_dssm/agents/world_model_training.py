@@ -1,13 +1,191 @@
-"""One step of Algorithm 2: constrained (REWO, optionally curriculum) world-model training."""
+"""Algorithm 2 in the package: the world model's config, its assembly, and one training step.
+
+* :class:`WorldModelTrainingConfig`: every value that building and training a world model uses
+  (sizes, likelihood, REWO, the curriculum, the optimiser). Both recipes' configs extend it.
+* :func:`build_world_model_training`: the one place that builds the DVBF, loads ψ from a base
+  checkpoint (with the mismatch check), and assembles REWO, the ELBO, the curriculum constraint
+  and the :class:`WorldModelTrainer`.
+* :class:`WorldModelTrainer`: Algorithm 2's loop body.
+* :func:`transfer_payload_of`: the finish, ψ* and the Fisher F for later transfer.
+"""
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Any, Literal, NamedTuple
 
 import torch
 from tensordict import TensorDictBase
 
-from mbac_dssm.objectives.curriculum import BayesianUpdateLoss, set_phase_lr
+from mbac_dssm.agents.checkpoint import load_checkpoint
+from mbac_dssm.cli import ConfigError
+from mbac_dssm.agents.transfer import check_transferable, load_psi, transfer_payload
+from mbac_dssm.modules.world_model import MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.objectives.constraints import REWO
+from mbac_dssm.objectives.curriculum import (BayesianUpdateLoss, set_phase_lr,
+                                             world_model_fisher, world_model_param_groups)
 from mbac_dssm.objectives.elbo import DVBFLoss
+
+EnvName = Literal["pendulum-state", "pendulum-pixels", "pendulum-pixels-heavy", "cartpole-state"]
+Method = Literal["scratch", "pt", "bu"]
+
+
+@dataclasses.dataclass
+class WorldModelTrainingConfig:
+    """What building and training a multi-level DVBF needs (Algorithm 2). The defaults are the
+    pixel pendulum's cpu preset; the recipes' command lines replace them with the chosen
+    ``--env`` / ``--preset``'s values (:mod:`mbac_dssm.agents.presets`)."""
+
+    env: EnvName = "pendulum-pixels"
+    """task"""
+    method: Method = "scratch"
+    """scratch (DVBF-REWO), pt (pre-trained ψ) or bu (pre-trained ψ + curriculum constraint)"""
+    init_from: str | None = None
+    """base checkpoint (sequence-model or MBAC run) whose ψ is loaded (pt, bu)"""
+    seed: int = 0
+    """seeds torch, data collection, the envs and sampling"""
+    preset: Literal["auto", "cpu", "full"] = "auto"
+    """the defaults of every other flag: full (thesis tables, for a GPU) or cpu (two cores);
+    auto: full on a GPU, cpu otherwise"""
+    device: str = "auto"
+    """torch device (auto: cuda if available, else cpu)"""
+    threads: int | None = None
+    """CPU threads for torch (default: torch's choice, the machine's cores)"""
+    d_y: int = 8
+    """auxiliary observation size d_y"""
+    d_z: int = 4
+    """latent state size d_z"""
+    k_init: int = 3
+    """observations read by the initial network"""
+    conv_channels: tuple[int, ...] = (16, 32, 64)
+    """pixel encoder channels (the decoder mirrors them; Table B.2: 32 64 128)"""
+    conv_precision: Literal["auto", "float32", "bfloat16"] = "float32"
+    """frame convolutions: float32, bfloat16 (autocast; weights and losses stay float32), or
+    auto: bfloat16 on a CPU with native AVX-512 BF16, float32 elsewhere"""
+    vector_hidden: tuple[int, ...] = (512, 512)
+    """y-encoder and x-decoder widths for vector observations (Table B.1)"""
+    z_hidden: tuple[int, ...] = (256, 256)
+    """z-encoder q_meas(z|y) widths (part of ψ)"""
+    y_dec_hidden: tuple[int, ...] = (256, 256)
+    """y-decoder p(y|z) widths"""
+    transition_hidden: tuple[int, ...] = (128, 128)
+    """transition q_trans(z'|z,u) widths (part of ψ)"""
+    init_hidden: tuple[int, ...] = (256, 256)
+    """initial network q_init(z_1|y_1:k) widths (part of ψ)"""
+    obs_scale: float = 0.3989422804014327
+    """σ_x of the Gaussian likelihood p(x|y) (frames: 1/sqrt(2π), so the NLL is π·SSE)"""
+    zeta_rec: float = 10.0
+    """ζ_rec, REWO's threshold on the reconstruction NLL in nats per step"""
+    nu_rec: float = 1.0
+    """ν_rec, rate of λ_rec's update"""
+    lambda_rec_init: float = 100.0
+    """λ_rec^init (Table B.1: 10, B.2: 100)"""
+    tau1: float = 1.0
+    """τ1 of Klushyn's update (relaxation toward 1)"""
+    tau2: float = 1.0
+    """τ2 of Klushyn's update (growth while violated)"""
+    ma_rate: float = 0.99
+    """α of the constraints' moving averages"""
+    initial_phase_means: bool = False
+    """reconstruct through the latents' means during REWO's initial phase, draws in the main
+    phase (docs/method.md)"""
+    psi_lr_scale: float = 0.1
+    """pt / bu: learning-rate scale of ψ during the initial phase"""
+    gamma_bu: float = 1.0
+    """bu: γ, scale of the curriculum term"""
+    zeta_bu: float = 0.3
+    """bu: ζ_bu, threshold of the curriculum constraint (B.1: 0.001, B.2: 0.3)"""
+    nu_bu: float = 100.0
+    """bu: ν_bu, rate of λ_bu's update"""
+    lambda_bu_init: float = 4.0
+    """bu: λ_bu^init (B.1: 5, B.2: 4); also scales the new parts' initial learning rate"""
+    lr_model: float = 3e-4
+    """world-model Adam learning rate"""
+    grad_clip: float = 100.0
+    """max global gradient norm of the world-model step (0: no clipping)"""
+    batch_size: int = 16
+    """windows per batch B"""
+    seq_len: int = 32
+    """steps per window T"""
+    logger: Literal["csv", "tensorboard", "wandb"] = "csv"
+    """TorchRL logger"""
+    progress: bool = True
+    """show tqdm progress bars"""
+
+    def world_model_config(self, obs_shape: tuple[int, ...], action_dim: int
+                           ) -> WorldModelConfig:
+        """The DVBF's sizes for observations of ``obs_shape``."""
+        return WorldModelConfig(
+            obs_shape=tuple(obs_shape), action_dim=action_dim, d_y=self.d_y, d_z=self.d_z,
+            k_init=self.k_init, vector_hidden=self.vector_hidden,
+            conv_channels=self.conv_channels, conv_precision=self.conv_precision,
+            z_hidden=self.z_hidden, y_dec_hidden=self.y_dec_hidden,
+            transition_hidden=self.transition_hidden, init_hidden=self.init_hidden,
+            obs_scale=self.obs_scale)
+
+
+class MissingFisherError(ConfigError):
+    """``--method bu`` from a checkpoint that holds no ψ* and F."""
+
+
+class WorldModelTraining(NamedTuple):
+    """What :func:`build_world_model_training` assembles."""
+
+    world_model: MultiLevelDVBF
+    loss: DVBFLoss
+    """the ELBO with REWO (``loss.rewo``)"""
+    curriculum: BayesianUpdateLoss | None
+    """the Bayesian-update constraint (``bu`` only)"""
+    trainer: "WorldModelTrainer"
+    base: dict[str, Any] | None
+    """the base checkpoint (pt, bu)"""
+
+
+def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[int, ...],
+                               action_dim: int, obs_key: str, *, extra_losses=(),
+                               extra_param_groups=()) -> WorldModelTraining:
+    """Build the DVBF, load ψ from ``cfg.init_from`` (pt, bu), and assemble REWO, the ELBO, the
+    curriculum constraint (bu) and the trainer over one Adam with the phase learning rates.
+
+    ``extra_losses`` (e.g. the reward model's) are trained in the same step; their parameters
+    come in ``extra_param_groups`` (Adam groups; ``base_lr`` keeps them at their rate).
+    """
+    if cfg.method != "scratch" and not cfg.init_from:
+        raise ConfigError(f"--method {cfg.method} needs --init-from a base checkpoint")
+    world_model = MultiLevelDVBF(cfg.world_model_config(obs_shape, action_dim)).to(cfg.device)
+    base = load_checkpoint(cfg.init_from) if cfg.method != "scratch" else None
+    if base is not None:
+        check_transferable(WorldModelConfig.from_dict(base["world_model_config"]),
+                           world_model.config)
+        load_psi(world_model, base["world_model"])
+    rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
+                ma_rate=cfg.ma_rate).to(cfg.device)
+    loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means)
+    loss.set_keys(observation=obs_key)
+    curriculum = None
+    if cfg.method == "bu":
+        if "fisher" not in base:
+            raise MissingFisherError(
+                f"{cfg.init_from} holds no Fisher information (ψ*, F): it is written when a "
+                f"sequence-model or MBAC run finishes; use a finished run's checkpoint")
+        curriculum = BayesianUpdateLoss(world_model, base["psi_star"], base["fisher"],
+                                        gamma=cfg.gamma_bu, zeta_bu=cfg.zeta_bu, nu_bu=cfg.nu_bu,
+                                        lambda_init=cfg.lambda_bu_init, tau1=cfg.tau1,
+                                        tau2=cfg.tau2, ma_rate=cfg.ma_rate).to(cfg.device)
+    groups = world_model_param_groups(world_model, cfg.lr_model, method=cfg.method,
+                                      psi_lr_scale=cfg.psi_lr_scale,
+                                      lambda_bu_init=cfg.lambda_bu_init)
+    optimizer = torch.optim.Adam([*groups, *extra_param_groups])
+    trainer = WorldModelTrainer(loss, optimizer, curriculum=curriculum, extra_losses=extra_losses,
+                                grad_clip=cfg.grad_clip or None)
+    return WorldModelTraining(world_model, loss, curriculum, trainer, base)
+
+
+def transfer_payload_of(world_model: MultiLevelDVBF, loader, obs_key: str, batches: int
+                        ) -> dict[str, Any]:
+    """The end of a base-task run: ψ* and the diagonal Fisher F on ``batches`` of its windows."""
+    return transfer_payload(world_model, world_model_fisher(world_model, loader, obs_key,
+                                                            batches))
 
 
 class NonFiniteLossError(FloatingPointError):

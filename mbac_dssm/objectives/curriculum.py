@@ -87,6 +87,33 @@ class _LossOf(nn.Module):
         return self.loss(self.module, *args)
 
 
+def negative_elbo(world_model, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """``rec + kl_z + kl_y`` (nats per step) of a batch: the loss the Fisher is taken of."""
+    terms = world_model.elbo_terms(x, u)
+    return terms.rec + terms.kl_z + terms.kl_y
+
+
+def world_model_fisher(world_model, loader, obs_key: str, batches: int) -> dict[str, torch.Tensor]:
+    """Diagonal empirical Fisher of ψ on ``batches`` batches of base-task windows (§3.2.1).
+
+    ``loader.sample()`` gives ``[B, T]`` windows (a :class:`~mbac_dssm.data.SequenceLoader` over
+    a dataset split or over the MBAC replay buffer); ``world_model`` is a
+    :class:`~mbac_dssm.modules.MultiLevelDVBF` (ψ = its ``psi_named_parameters``).
+    """
+    def data():
+        for _ in range(batches):
+            b = loader.sample()
+            yield b.get(obs_key), b.get("action")
+
+    was_training = world_model.training
+    world_model.eval()
+    try:
+        return diagonal_fisher(world_model, negative_elbo, data(),
+                               [n for n, _ in world_model.psi_named_parameters()])
+    finally:
+        world_model.train(was_training)
+
+
 # -- the constraint ----------------------------------------------------------------------------
 class BayesianUpdateLoss(LossModule):
     """The curriculum constraint ``cur = γ Σ F (ψ - ψ*)²`` with its multiplier λ_bu.

@@ -1,0 +1,201 @@
+"""Model-based actor-critic with a multi-level DVBF on the pixel pendulum: Algorithm 1.
+
+Random warm-up data, a world-model warm-up, then one collected trajectory every N updates; each
+update trains the world model (REWO, and the curriculum constraint for ``bu``), the reward model,
+and the actor-critic in imagined rollouts (Table B.3's loop)::
+
+    python recipes/pixel_pendulum_mbac.py --preset cpu --out runs/mbac
+    python recipes/pixel_pendulum_mbac.py --method bu --init-from runs/mbac-state/checkpoint.pt
+    python recipes/pixel_pendulum_mbac.py --resume runs/mbac          # continue a killed run
+    python recipes/pixel_pendulum_mbac.py --env pendulum-state --print-config
+
+The run folder gets ``logs/`` (TorchRL logger), ``checkpoint.pt`` and ``config.json``
+(everything to resume), ``replay/`` (the memory-mapped replay buffer), ``eval.json``,
+``summary.json``, ``rewards.png``, ``world_model_curves.png`` and ``rollout.gif`` (real frames
+beside the model's reconstruction).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend before anything loads it
+import torch
+from tqdm.auto import tqdm
+
+from mbac_dssm.agents.mbac import Clock, MBACAgent, MBACConfig, summary_of
+from mbac_dssm.agents.presets import mbac_defaults
+from mbac_dssm.agents.transfer import TransferMismatchError
+from mbac_dssm.agents.world_model_training import NonFiniteLossError
+from mbac_dssm.cli import ConfigError, error_boundary, parse_config
+from mbac_dssm.evaluation.plots import plot_curves
+from mbac_dssm.evaluation.rollouts import rollout_video
+
+
+Config = MBACConfig
+"""the recipe's flags: every field of :class:`~mbac_dssm.agents.mbac.MBACConfig`"""
+
+
+@dataclasses.dataclass
+class Resume:
+    """``--resume RUN``: continue a run with the config saved in its folder."""
+
+    resume: str
+    """run folder to continue from its last checkpoint (the other flags come from its
+    config.json, except these)"""
+    env_steps: int | None = None
+    """extend the run to this many env steps (default: the saved value)"""
+    minutes: float | None = None
+    """a new wall-time limit in minutes, counted from the run's start (default: the saved one)"""
+    progress: bool = True
+    """show tqdm progress bars"""
+
+
+def start(cfg: MBACConfig | Resume) -> MBACAgent:
+    """A fresh run, or the one in ``--resume`` continued from its checkpoint."""
+    if isinstance(cfg, Resume):
+        extend = {k: getattr(cfg, k) for k in ("env_steps", "minutes")
+                  if getattr(cfg, k) is not None}
+        return MBACAgent.resume(cfg.resume, progress=cfg.progress, **extend)
+    if not cfg.env.startswith("pendulum"):
+        raise ConfigError(f"--env must be a pendulum task, got {cfg.env!r}")
+    if (Path(cfg.out) / "checkpoint.pt").exists():
+        raise ConfigError(f"{cfg.out} already holds a run; --resume {cfg.out} to continue it, "
+                          f"or choose another --out")
+    torch.manual_seed(cfg.seed)
+    return MBACAgent(cfg)
+
+
+def main(cfg: MBACConfig | Resume) -> dict:
+    agent = start(cfg)
+    cfg = agent.cfg
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    from torchrl.record.loggers import get_logger
+
+    logger = get_logger(cfg.logger, logger_name=str(agent.out), experiment_name="logs")
+    clock = Clock(agent.counters["wall_s"])
+    progress = Progress(agent, logger, clock)
+
+    # Warm-up data: uniformly random trajectories (Table B.3: 4000 decisions).
+    agent.collect_warmup(on_trajectory=progress.collected)
+    # Warm-up phase of the world model (no policy learning yet).
+    while agent.updates < cfg.warmup_updates:
+        progress.updated(agent.update(train_agent=False))
+    if not agent.evals:
+        progress.evaluated()
+
+    collector = agent.collector()
+    trajectories = iter(collector)
+    while agent.env_steps < cfg.env_steps and not progress.out_of_time():  # line 12
+        for _ in range(cfg.collect_every):  # lines 6-11: model, policy and critic learning
+            progress.updated(agent.update(train_agent=True))
+        agent.add_trajectory(next(trajectories))  # lines 4-5: act in the real env, store
+        progress.collected()
+    collector.shutdown()
+    progress.close()
+    return finish(agent, logger, clock)
+
+
+class Progress:
+    """The run's bar (real budget: env steps, and minutes when capped), logged rows every 50
+    updates, evaluations every ``eval_every`` env steps, checkpoints every ``checkpoint_every``
+    updates."""
+
+    def __init__(self, agent: MBACAgent, logger, clock: Clock):
+        self.agent, self.logger, self.clock = agent, logger, clock
+        cfg = agent.cfg
+        self.bar = tqdm(total=cfg.env_steps, initial=agent.env_steps, unit="env step",
+                        desc=f"MBAC {cfg.env} {cfg.method}", disable=not cfg.progress)
+        self.next_eval = (agent.env_steps // cfg.eval_every + 1) * cfg.eval_every
+        self.postfix: dict[str, str] = {}
+
+    def out_of_time(self) -> bool:
+        minutes = self.agent.cfg.minutes
+        return bool(minutes) and self.clock() > 60 * minutes
+
+    def updated(self, logs: dict) -> None:
+        agent, cfg = self.agent, self.agent.cfg
+        n = agent.updates
+        if n % 50 == 0 or n == 1:
+            row = {"update": n, "env_steps": agent.env_steps, "wall_s": self.clock(), **logs}
+            agent.history.append(row)
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    self.logger.log_scalar(f"train/{k}", v, step=n)
+            self.postfix.update(rec=f"{logs['rec']:.3g}",
+                                phase="init" if logs["initial_phase"] else "main")
+            self._show()
+        if n % cfg.checkpoint_every == 0:
+            agent.counters["wall_s"] = self.clock()
+            agent.save()
+
+    def collected(self) -> None:
+        agent = self.agent
+        self.bar.update(agent.env_steps - self.bar.n)
+        if agent.env_steps >= self.next_eval and agent.updates > 0:
+            self.evaluated()
+            self.next_eval += agent.cfg.eval_every
+
+    def evaluated(self) -> None:
+        agent = self.agent
+        agent.counters["wall_s"] = self.clock()
+        row = agent.evaluate()
+        for k, v in row.items():
+            self.logger.log_scalar(f"eval/{k}", v, step=row["env_steps"])
+        self.postfix["ret"] = f"{row['return_standard']:.0f}"
+        self._show()
+        tqdm.write(f"[eval] env steps {row['env_steps']}: return {row['return_standard']:.1f} "
+                   f"(standard {agent.eval_len}-decision episode), "
+                   f"{row['return_train_len']:.1f} (training length)")
+
+    def _show(self) -> None:
+        minutes = self.agent.cfg.minutes
+        if minutes:
+            self.postfix["time"] = f"{self.clock() / 60:.1f}/{minutes:g} min"
+        self.bar.set_postfix(self.postfix, refresh=False)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def finish(agent: MBACAgent, logger, clock: Clock) -> dict:
+    """Final evaluation against a random policy, ψ* and F for later transfer, pictures."""
+    cfg = agent.cfg
+    agent.counters["wall_s"] = clock()
+    final = agent.evaluate(cfg.final_episodes)
+    random = agent.evaluate_random(cfg.final_episodes)
+    agent.save(agent.transfer_payload())
+    summary = summary_of(agent, final, random)
+    (agent.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (agent.out / "eval.json").write_text(json.dumps(agent.evals, indent=2))
+    plot_curves(agent.evals, ["return_standard", "return_train_len"], agent.out / "rewards.png",
+                x_key="env_steps", title=f"{cfg.env} {cfg.method}: evaluation return "
+                f"(random policy: {random['mean']:.1f})")
+    plot_curves(agent.history, ["rec", "kl_z", "lambda_rec", "reward_mse", "lambda_return",
+                                "loss_value"], agent.out / "world_model_curves.png",
+                title=f"{cfg.env} {cfg.method}: training", log_keys=("lambda_rec",))
+    rollout_video(agent.eval_env, agent.policy, agent.world_model, agent.obs_key,
+                  agent.out / "rollout.gif", max_steps=min(agent.eval_len, 150),
+                  reward_scale=cfg.action_repeat)
+    return summary
+
+
+def cli(config_cls: type = Config, argv=None, description: str = __doc__) -> dict:
+    """The recipe's command line: parse (with the env's preset), run, print the summary."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if any(a == "--resume" or a.startswith("--resume=") for a in argv):
+        cfg = parse_config(Resume, argv, description=description)
+    else:
+        cfg = parse_config(config_cls, argv, defaults_for=mbac_defaults, description=description)
+    with error_boundary(TransferMismatchError, NonFiniteLossError, FileNotFoundError):
+        result = main(cfg)
+    print(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,192 @@
+"""Train a multi-level fusion DVBF sequence model with REWO (and the curriculum constraint).
+
+Algorithm 2 of the thesis, top to bottom::
+
+    python recipes/train_sequence_model.py --env pendulum-state --updates 20000 --out runs/pend
+    python recipes/train_sequence_model.py --env cartpole-state --d-z 3 \\
+        --init-from runs/pend/checkpoint.pt --method bu --out runs/cart-bu
+
+Writes into ``--out``: ``logs/`` (TorchRL logger), ``history.json``, ``checkpoint.pt`` (model,
+optimiser, REWO / curriculum state, config; with ψ* and the Fisher once training ends),
+``summary.json`` and pictures (training curves, truth / filtered / predicted, latent manifold).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from mbac_dssm.agents.checkpoint import save_checkpoint
+from mbac_dssm.agents.presets import resolve_machine, sequence_model_defaults
+from mbac_dssm.agents.transfer import TransferMismatchError
+from mbac_dssm.agents.world_model_training import (EnvName, NonFiniteLossError, WorldModelTrainingConfig,
+                                                   build_world_model_training,
+                                                   transfer_payload_of)
+from mbac_dssm.cli import error_boundary, parse_config
+from mbac_dssm.data import SequenceDataset, collect_dataset
+from mbac_dssm.evaluation.plots import plot_curves
+from mbac_dssm.evaluation.report import heldout_elbo, sequence_model_report
+
+MSE_HORIZON = 30
+"""open-loop steps of the MSE-30 metric (§4.2.2)"""
+
+
+@dataclasses.dataclass
+class Config(WorldModelTrainingConfig):
+    """Algorithm 2's run: the world model's values and the data, budget and logging."""
+
+    env: EnvName = "pendulum-state"
+    """task to learn (its dataset is collected if --data is missing)"""
+    data: str | None = None
+    """dataset folder (default: data/<env>-<preset>); collected when it does not exist"""
+    out: str | None = None
+    """run folder (default: runs/seq-<env>-<method>-s<seed>)"""
+    updates: int = 20000
+    """optimiser steps"""
+    minutes: float = 0.0
+    """stop after this many minutes of training even if --updates is not reached (0: no
+    limit)"""
+    episodes: int = 1000
+    """episodes to collect when the dataset is missing"""
+    steps: int = 100
+    """steps per collected episode"""
+    log_every: int = 50
+    """updates between logged training rows"""
+    val_every: int = 1000
+    """updates between validations (held-out NLL / KL, MSE-30) and checkpoints"""
+    fisher_batches: int = 8
+    """batches of training windows for the final diagonal Fisher of ψ"""
+
+    def __post_init__(self):
+        if self.out is None:
+            self.out = f"runs/seq-{self.env}-{self.method}-s{self.seed}"
+
+
+def open_or_collect(cfg: Config) -> SequenceDataset:
+    path = Path(cfg.data)
+    if (path / "dataset.json").is_file():
+        ds = SequenceDataset(path)
+        if ds.env_name != cfg.env:
+            raise SystemExit(f"error: {path} holds {ds.env_name!r} data, not {cfg.env!r}")
+        return ds
+    return collect_dataset(cfg.env, cfg.episodes, cfg.steps, path, seed=cfg.seed,
+                           progress=cfg.progress)
+
+
+def main(cfg: Config) -> dict:
+    cfg = resolve_machine(cfg)
+    if cfg.data is None:
+        cfg = dataclasses.replace(cfg, data=f"data/{cfg.env}-{cfg.preset}")
+    torch.manual_seed(cfg.seed)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    dataset = open_or_collect(cfg)
+    if dataset.steps < cfg.k_init + MSE_HORIZON or dataset.steps < cfg.seq_len:
+        raise SystemExit(f"error: {dataset.path} has episodes of {dataset.steps} steps; MSE-30 "
+                         f"needs {cfg.k_init + MSE_HORIZON} and --seq-len {cfg.seq_len}")
+    key = dataset.obs_key
+    # The model; for pt / bu ψ from the base task (and its ψ*, F for the constraint); lines 1-2
+    # of Algorithm 2: the dual variables and the initial phase.
+    obs_shape = tuple(dataset.meta["keys"][key]["shape"])
+    action_dim = dataset.meta["keys"]["action"]["shape"][0]
+    wm = build_world_model_training(cfg, obs_shape, action_dim, key)
+    world_model, trainer, rewo = wm.world_model, wm.trainer, wm.loss.rewo
+
+    from torchrl.record.loggers import get_logger
+    logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="logs")
+    train_loader = dataset.loader("train", cfg.batch_size, cfg.seq_len, cfg.device)
+    val_loader = dataset.loader("val", cfg.batch_size, cfg.seq_len, cfg.device)
+    history: list[dict] = []
+
+    def checkpoint(extra: dict | None = None) -> None:
+        save_checkpoint({"world_model": world_model.state_dict(),
+                         "world_model_config": world_model.config.as_dict(),
+                         "trainer": trainer.state_dict(), "config": dataclasses.asdict(cfg),
+                         "env": cfg.env, "obs_key": key, "updates": update,
+                         **(extra or {})}, out / "checkpoint.pt")
+        (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+
+    start = time.perf_counter()
+    update = 0
+    bar = tqdm(total=cfg.updates, desc=f"{cfg.env} {cfg.method}", disable=not cfg.progress)
+    while update < cfg.updates:  # line 3: repeat
+        logs = trainer.step(train_loader.sample())  # lines 4-15
+        update += 1
+        bar.update()
+        if update % cfg.log_every == 0 or update == 1:
+            row = {"update": update, "wall_s": time.perf_counter() - start, **logs}
+            history.append(row)
+            for k, v in row.items():
+                logger.log_scalar(f"train/{k}", v, step=update)
+            bar.set_postfix(rec=f"{logs['rec']:.3g}", kl_z=f"{logs['kl_z']:.3g}",
+                            lam=f"{logs['lambda_rec']:.3g}", phase="init" if logs[
+                                "initial_phase"] else "main")
+        if update % cfg.val_every == 0:
+            history.append(validate(world_model, dataset, val_loader, update, start, logger))
+            checkpoint()
+        if cfg.minutes and time.perf_counter() - start > 60 * cfg.minutes:
+            break
+    bar.close()
+    wall = time.perf_counter() - start
+
+    # The base-task posterior for later transfer: ψ* and the diagonal Fisher (§3.2.1).
+    payload = transfer_payload_of(world_model, train_loader, key, cfg.fisher_batches)
+    report = sequence_model_report(world_model, dataset, device=cfg.device, out_dir=out,
+                                   batch_size=cfg.batch_size, seq_len=cfg.seq_len)
+    checkpoint(payload)
+    summary = {
+        "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
+        "updates": update, "wall_s": round(wall, 1),
+        "initial_phase_ended_at": int(rewo.switched_at), "lambda_rec": rewo.lambda_rec,
+        **{k: v for k, v in report.items() if k not in ("per_step", "per_step_naive")},
+        "mse_per_step": report["per_step"], "mse_per_step_naive": report["per_step_naive"],
+        "data": str(cfg.data), "init_from": cfg.init_from,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    (out / "history.json").write_text(json.dumps(history))
+    train_rows = [r for r in history if "rec" in r]
+    plot_curves(train_rows, ["rec", "kl_z", "kl_y", "lambda_rec", "initial_phase", "cur",
+                             "lambda_bu", "grad_norm"], out / "training_curves.png",
+                title=f"{cfg.env} {cfg.method}: training", log_keys=("lambda_rec", "grad_norm"))
+    val_rows = [r for r in history if "val_mse30" in r]
+    if val_rows:
+        plot_curves(val_rows, ["val_mse30", "val_nll", "val_kl_z"], out / "validation_curves.png",
+                    title=f"{cfg.env} {cfg.method}: validation", log_keys=("val_mse30",))
+    return summary
+
+
+def validate(world_model, dataset, val_loader, update, start, logger) -> dict:
+    """Held-out NLL / KL-z and MSE-30 on a slice of the validation episodes."""
+    from mbac_dssm.evaluation.metrics import open_loop_mse
+
+    world_model.eval()
+    elbo = heldout_elbo(world_model, val_loader, dataset.obs_key, batches=4)
+    mse = open_loop_mse(world_model, dataset.episodes("val", 50), dataset.obs_key,
+                        device=next(world_model.parameters()).device)
+    world_model.train()
+    row = {"update": update, "wall_s": time.perf_counter() - start,
+           "val_nll": elbo["nll"], "val_kl_z": elbo["kl_z"], "val_kl_y": elbo["kl_y"],
+           "val_mse30": mse["mse30"], "val_mse30_naive": mse["mse30_naive"]}
+    for k, v in row.items():
+        if k.startswith("val_"):
+            logger.log_scalar(k.replace("val_", "val/"), v, step=update)
+    return row
+
+
+def cli(argv=None) -> dict:
+    """The recipe's command line: parse (with the env's preset), train, print the summary."""
+    cfg = parse_config(Config, argv, defaults_for=sequence_model_defaults, description=__doc__)
+    with error_boundary(TransferMismatchError, NonFiniteLossError, FileNotFoundError):
+        summary = main(cfg)
+    print(json.dumps({k: v for k, v in summary.items() if not k.startswith("mse_per")}, indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    cli()
