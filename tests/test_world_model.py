@@ -1,7 +1,9 @@
-"""The multi-level fusion DVBF: shapes, the fusion filter, prediction, ψ, TorchRL faces."""
+"""The multi-level fusion DVBF: shapes, the fusion filter, prediction, imagination, report, ψ,
+named returns, TorchRL faces."""
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mbac_dssm.modules import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.modules.distributions import product_of_gaussians
@@ -52,6 +54,67 @@ def test_predict_filters_the_context_then_rolls_the_transition_mean_open_loop():
     x2 = x.clone()
     x2[:, 3:] = 100.0
     torch.testing.assert_close(wm.predict(x2, u, context=3), pred)
+
+
+def test_imagine_rolls_the_transition_under_a_closed_loop_policy():
+    wm = small(d_z=4)
+    z0 = torch.randn(3, 4)
+    policy = lambda z: torch.tanh(z[..., :1])  # noqa: E731
+    out = wm.imagine(z0, policy, horizon=6, sample_next=False)
+    assert out.z.shape == (3, 7, 4) and out.action.shape == (3, 6, 1)
+    z = z0
+    for t in range(6):
+        torch.testing.assert_close(out.action[:, t], policy(z))
+        z = wm.transition(z, policy(z))[0]
+        torch.testing.assert_close(out.z[:, t + 1], z)
+    torch.testing.assert_close(out.z[:, 0], z0)
+    drawn = wm.imagine(z0, policy, horizon=6)  # sampling: a different, noisy future
+    assert not torch.allclose(drawn.z[:, 1:], out.z[:, 1:])
+
+
+def test_report_puts_the_truth_beside_open_loop_predictions_and_their_error():
+    wm = small()
+    x, u = torch.randn(2, 10, 2), torch.rand(2, 10, 1)
+    rep = wm.report(x, u, context=3)
+    torch.testing.assert_close(rep.prediction, wm.predict(x, u, context=3))
+    torch.testing.assert_close(rep.truth, x[:, 3:])
+    torch.testing.assert_close(rep.error, rep.prediction - rep.truth)
+    frames = small((3, 32, 32), conv_channels=(8, 8, 8))
+    x = torch.randint(0, 256, (1, 6, 3, 32, 32), dtype=torch.uint8)
+    rep = frames.report(x, torch.rand(1, 6, 1))
+    assert rep.truth.shape == rep.prediction.shape == (1, 3, 3, 32, 32)
+    assert rep.truth.dtype == torch.float32 and rep.truth.max() <= 1.0  # frames in [0, 1]
+
+
+def test_every_multi_tensor_return_is_named():
+    wm = small(d_z=4)
+    x, u = torch.randn(2, 5, 2), torch.rand(2, 5, 1)
+    step = wm.transition_step(torch.randn(2, 4), u[:, 0], sample_next=False)
+    torch.testing.assert_close(step.z, step.loc)  # the mean when not sampling
+    assert step[0] is step.z  # old callers that took [0] still work
+    y = wm.encode(x)
+    assert y.loc.shape == y.scale.shape == (2, 5, 8)
+    assert wm.initial_state(y.loc).loc.shape == (2, 4)
+    assert wm.filter_y(y.loc, u).prior_scale.shape == (2, 5, 4)
+    assert wm.fuse(y.loc[:, 1], torch.randn(2, 4), u[:, 0]).scale.shape == (2, 4)
+    elbo = wm.elbo(x, u, sample_latents=False)
+    assert elbo.z.shape == (2, 5, 4)
+    assert wm.elbo_terms(x, u, sample_latents=False) == elbo.terms
+    terms, z = wm.elbo_terms(x, u, sample_latents=False, return_latents=True)  # old callers
+    torch.testing.assert_close(z, elbo.z)
+
+
+def test_transition_face_follows_the_exploration_type_and_its_latent_key():
+    wm = small(d_z=4)
+    face = wm.transition_module("s")
+    td = TensorDict(s=torch.randn(5, 4), action=torch.rand(5, 1), batch_size=[5])
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        mean = face(td.clone())
+    torch.testing.assert_close(mean["next", "s"], mean["next", "s_loc"])
+    with set_exploration_type(ExplorationType.RANDOM):
+        draw = face(td.clone())
+    assert not torch.allclose(draw["next", "s"], draw["next", "s_loc"])
+    assert not torch.allclose(face(td.clone())["next", "s"], mean["next", "s"])  # default: draw
 
 
 def test_psi_is_the_z_encoder_transition_and_initial_network():

@@ -3,9 +3,15 @@
 A policy in the real env needs ``z_t`` from the observations so far. :class:`OnlineFilter` is a
 ``TensorDictModule`` in the TorchRL style of recurrent modules: its state lives in the
 TensorDict under ``"filter_*"`` keys, it writes the next state to ``("next", "filter_*")``, and
-the env carries it with a :class:`~torchrl.envs.TensorDictPrimer` (zeros at reset) next to an
-:class:`~torchrl.envs.InitTracker` (``"is_init"`` restarts the filter). Use
-:func:`acting_env` and :func:`acting_policy` to assemble both.
+the env carries it with the :class:`~torchrl.envs.TensorDictPrimer` of
+:meth:`OnlineFilter.make_tensordict_primer` (zeros at reset) next to an
+:class:`~torchrl.envs.InitTracker` (``"is_init"`` restarts the filter), as for TorchRL's
+``LSTMModule``. :func:`acting_env` and :func:`acting_policy` assemble both; a TorchRL user can
+equally write::
+
+    env = TransformedEnv(base_env, InitTracker())
+    policy = acting_policy(world_model, actor, "observation")
+    env.append_transform(get_primers_from_module(policy))  # torchrl.modules.utils
 
 Per step t after a reset (k = ``k_init``):
 
@@ -30,6 +36,7 @@ STATE_KEYS = ("filter_z", "filter_y", "filter_u", "filter_t", "filter_u_prev")
 
 
 def filter_state_specs(world_model: MultiLevelDVBF) -> dict:
+    """Unbatched specs of the filter state carried between steps."""
     c = world_model.config
     return {"filter_z": Unbounded(shape=(c.d_z,)),
             "filter_y": Unbounded(shape=(c.k_init, c.d_y)),
@@ -54,6 +61,14 @@ class OnlineFilter(TensorDictModuleBase):
         self.in_keys = [obs_key, "is_init", *STATE_KEYS]
         self.out_keys = ["z", ("next", "filter_z"), ("next", "filter_y"), ("next", "filter_t")]
 
+    def make_tensordict_primer(self) -> TensorDictPrimer:
+        """The :class:`~torchrl.envs.TensorDictPrimer` that puts the zero filter state
+        (every ``"filter_*"`` key, also those :class:`RecordAction` writes) into the env's
+        specs and its resets, as TorchRL's recurrent modules do. The env also needs an
+        :class:`~torchrl.envs.InitTracker`."""
+        return TensorDictPrimer(filter_state_specs(self.world_model), default_value=0,
+                                expand_specs=True)
+
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         wm, k = self.world_model, self.world_model.config.k_init
@@ -65,7 +80,7 @@ class OnlineFilter(TensorDictModuleBase):
         y_hist = torch.where(init[:, None, None], 0.0, flat.get("filter_y"))
         u_hist = flat.get("filter_u")
         z_prev = flat.get("filter_z")
-        y = wm.encode(x)[0]  # mean of q(y | x_t)
+        y = wm.encode(x).loc  # mean of q(y | x_t)
         rows = torch.arange(y.shape[0], device=y.device)
         slot = t.clamp(max=k - 1)
         y_hist = y_hist.clone()
@@ -74,12 +89,12 @@ class OnlineFilter(TensorDictModuleBase):
         if (t < k - 1).any():  # fill the missing initial observations with the latest one
             ahead = torch.arange(k, device=y.device)[None, :] > slot[:, None]
             filled = torch.where(ahead[..., None], y[:, None], y_hist)
-            z = torch.where((t < k - 1)[:, None], wm.initial_state(filled)[0], z)
+            z = torch.where((t < k - 1)[:, None], wm.initial_state(filled).loc, z)
         if (t == k - 1).any():  # the training filter's z_k
-            z_k = wm.filter_y(y_hist, u_hist, sample_latents=False)[0][:, -1]
+            z_k = wm.filter_y(y_hist, u_hist, sample_latents=False).z_loc[:, -1]
             z = torch.where((t == k - 1)[:, None], z_k, z)
         if (t >= k).any():
-            z_fused = wm.fuse(y, z_prev, flat.get("filter_u_prev"))[0]
+            z_fused = wm.fuse(y, z_prev, flat.get("filter_u_prev")).loc
             z = torch.where((t >= k)[:, None], z_fused, z)
         flat.set("z", z)
         flat.set(("next", "filter_z"), z)
@@ -117,9 +132,10 @@ class RecordAction(TensorDictModuleBase):
 
 
 def acting_env(env: EnvBase, world_model: MultiLevelDVBF) -> TransformedEnv:
-    """``env`` with an :class:`InitTracker` and the filter state's :class:`TensorDictPrimer`."""
-    specs = filter_state_specs(world_model)
-    return TransformedEnv(env, Compose(InitTracker(), TensorDictPrimer(specs, default_value=0)))
+    """``env`` with an :class:`InitTracker` and the filter state's :class:`TensorDictPrimer`
+    (:meth:`OnlineFilter.make_tensordict_primer`)."""
+    primer = OnlineFilter(world_model).make_tensordict_primer()
+    return TransformedEnv(env, Compose(InitTracker(), primer))
 
 
 def acting_policy(world_model: MultiLevelDVBF, actor: TensorDictModule, obs_key: str,

@@ -1,18 +1,22 @@
 """The agent's networks in latent space (thesis §2.4.4, Table B.3): reward, actor, critic.
 
-All read the latent state under the key ``"z"``:
+All read the latent state under ``latent_key`` (default ``"z"``):
 
-* reward model ``r(z, u)``: ``TensorDictModule`` in ``["z", "action"]`` out ``["reward"]``;
-* actor ``π(u | z)``: a TorchRL ``ProbabilisticActor`` with a tanh-squashed Gaussian, in ``["z"]``
-  out ``["action"]`` (``"loc"``, ``"scale"`` as intermediate keys);
-* critic ``V(z)``: a TorchRL ``ValueOperator``, in ``["z"]`` out ``["state_value"]``.
+* reward model ``r(z, u)``: ``TensorDictModule`` in ``[latent_key, "action"]`` out
+  ``["reward"]``; :func:`reward_head` gives the same network writing ``("next", "reward")``,
+  the layout of TorchRL's :class:`~torchrl.modules.WorldModel`;
+* actor ``π(u | z)``: a TorchRL ``ProbabilisticActor`` with a tanh-squashed Gaussian, in
+  ``[latent_key]`` out ``["action", "action_log_prob"]`` (``"loc"``, ``"scale"`` as
+  intermediate keys);
+* critic ``V(z)``: a TorchRL ``ValueOperator``, in ``[latent_key]`` out ``["state_value"]``.
 """
 from __future__ import annotations
 
 from typing import Sequence
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
@@ -54,11 +58,44 @@ class RewardModel(nn.Module):
 
 
 def make_reward_module(d_z: int, d_u: int, hidden: Sequence[int] = (256, 256), *,
-                       reward_range: tuple[float, float] | None = None) -> TensorDictModule:
-    """The reward model with keys: in ``["z", "action"]``, out ``["reward"]``; optionally
-    bounded to ``reward_range``."""
+                       reward_range: tuple[float, float] | None = None,
+                       latent_key: NestedKey = "z") -> TensorDictModule:
+    """The reward model with keys: in ``[latent_key, "action"]``, out ``["reward"]``;
+    optionally bounded to ``reward_range``."""
     return TensorDictModule(RewardModel(d_z, d_u, hidden, reward_range),
-                            in_keys=["z", "action"], out_keys=["reward"])
+                            in_keys=[latent_key, "action"], out_keys=["reward"])
+
+
+def reward_head(reward_model: TensorDictModule) -> TensorDictModule:
+    """The same reward network (shared parameters) writing under ``"next"``: ``r(z_t, u_t)``
+    as the reward of the step that leaves ``z_t``.
+
+    TorchRL's :class:`~torchrl.modules.WorldModel` runs its ``dynamics`` before its
+    ``reward_head`` and :class:`~torchrl.envs.model_based.WorldModelEnv` reads
+    ``("next", "reward")``. Our dynamics (:meth:`MultiLevelDVBF.transition_module`) write
+    ``("next", "z")`` and leave the root ``"z"`` alone, so this head still reads ``z_t``, not
+    ``z_{t+1}``. Out keys already under ``"next"`` are kept.
+    :func:`~mbac_dssm.agents.imagined_env.torchrl_world_model_env` assembles the whole
+    ``WorldModelEnv``.
+
+    Example:
+        >>> from torchrl.modules import WorldModel
+        >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+        >>> wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_z=4))
+        >>> reward = make_reward_module(4, 1)
+        >>> model = WorldModel(wm.filter_module(), wm.transition_module(), reward_head(reward))
+        >>> import torch; from tensordict import TensorDict
+        >>> td = model.step(TensorDict(z=torch.randn(3, 4), action=torch.zeros(3, 1),
+        ...                            batch_size=[3]))
+        >>> td["next", "reward"].shape, td["next", "z"].shape
+        (torch.Size([3, 1]), torch.Size([3, 4]))
+    """
+    if type(reward_model) is not TensorDictModule:
+        raise TypeError(f"reward_head wraps a TensorDictModule, got {type(reward_model).__name__}")
+    out_keys = [key if isinstance(key, tuple) and key[0] == "next" else
+                ("next", *(key if isinstance(key, tuple) else (key,)))
+                for key in reward_model.out_keys]
+    return TensorDictModule(reward_model.module, in_keys=reward_model.in_keys, out_keys=out_keys)
 
 
 class _ScaleFloor(nn.Module):
@@ -73,25 +110,25 @@ class _ScaleFloor(nn.Module):
 
 
 def make_actor(d_z: int, action_spec: Bounded, hidden: Sequence[int] = (128, 128), *,
-               min_scale: float = 1e-2) -> ProbabilisticActor:
+               min_scale: float = 1e-2, latent_key: NestedKey = "z",
+               log_prob_key: NestedKey = "action_log_prob") -> ProbabilisticActor:
     """``π(u | z)``: MLP (Table B.3: 128-128) → ``(loc, scale)`` → ``TanhNormal`` in the
     action box. ``ExplorationType.RANDOM`` samples (reparameterised), ``DETERMINISTIC`` takes
     the mode."""
     d_u = action_spec.shape[-1]
     net = nn.Sequential(mlp(d_z, 2 * d_u, hidden),
                         NormalParamExtractor(scale_mapping="biased_softplus_1.0"))
-    module = TensorDictModule(nn.Sequential(net), in_keys=["z"], out_keys=["loc", "scale"])
+    module = TensorDictModule(nn.Sequential(net), in_keys=[latent_key], out_keys=["loc", "scale"])
     floor = TensorDictModule(_ScaleFloor(min_scale), in_keys=["loc", "scale"],
                              out_keys=["loc", "scale"])
-    from tensordict.nn import TensorDictSequential
-
     return ProbabilisticActor(
         TensorDictSequential(module, floor), in_keys=["loc", "scale"], out_keys=["action"],
         spec=action_spec, distribution_class=TanhNormal,
         distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
-        return_log_prob=True, log_prob_key="action_log_prob", default_interaction_type="random")
+        return_log_prob=True, log_prob_key=log_prob_key, default_interaction_type="random")
 
 
-def make_critic(d_z: int, hidden: Sequence[int] = (256, 256)) -> ValueOperator:
-    """``V(z)``: MLP (Table B.3: 256-256), in ``["z"]`` out ``["state_value"]``."""
-    return ValueOperator(mlp(d_z, 1, hidden), in_keys=["z"], out_keys=["state_value"])
+def make_critic(d_z: int, hidden: Sequence[int] = (256, 256), *,
+                latent_key: NestedKey = "z") -> ValueOperator:
+    """``V(z)``: MLP (Table B.3: 256-256), in ``[latent_key]`` out ``["state_value"]``."""
+    return ValueOperator(mlp(d_z, 1, hidden), in_keys=[latent_key], out_keys=["state_value"])

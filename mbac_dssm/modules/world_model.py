@@ -19,16 +19,19 @@ The transferable parameters ψ are the z-encoder, the transition and the initial
 from __future__ import annotations
 
 import dataclasses
-from typing import Iterator, NamedTuple
+from typing import Callable, Iterator, NamedTuple
 
 import torch
 from torch import nn
 
 from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from mbac_dssm.modules.distributions import (gaussian_nll, kl_diag_gaussians,
                                              kl_to_standard_normal, product_of_gaussians, sample)
-from mbac_dssm.modules.networks import ConvDecoder, ConvEncoder, GaussianMLP, Transition, mlp
+from mbac_dssm.modules.networks import (ConvDecoder, ConvEncoder, GaussianMLP, Transition, mlp,
+                                        set_mlp_precision)
 
 PSI_MODULES: tuple[str, ...] = ("z_encoder", "transition", "initial_net")
 """the shared, transferable parts ψ (grey block of Figure 3.1)"""
@@ -55,6 +58,9 @@ class WorldModelConfig:
     conv_precision: str = "float32"
     """precision of the frame convolutions: ``"float32"`` or ``"bfloat16"`` (autocast; weights,
     the filter and every loss term stay float32)"""
+    mlp_precision: str = "float32"
+    """precision of every MLP's matmuls: ``"float32"`` or ``"bfloat16"`` (autocast; weights,
+    the filter's Gaussians and every loss term stay float32)"""
     z_hidden: tuple[int, ...] = (256, 256)
     """z-encoder q_meas(z|y) widths"""
     y_dec_hidden: tuple[int, ...] = (256, 256)
@@ -96,6 +102,51 @@ class FilterOutput(NamedTuple):
     prior_scale: torch.Tensor
 
 
+class Gaussian(NamedTuple):
+    """A diagonal Gaussian as its ``(loc, scale)`` tensors."""
+
+    loc: torch.Tensor
+    scale: torch.Tensor
+
+
+class LatentFilterOutput(NamedTuple):
+    """The z-level of the filter (:meth:`MultiLevelDVBF.filter_y`), every field ``[B, T, d_z]``."""
+
+    z_loc: torch.Tensor
+    z_scale: torch.Tensor
+    z: torch.Tensor
+    prior_loc: torch.Tensor
+    prior_scale: torch.Tensor
+
+
+class TransitionStep(NamedTuple):
+    """One latent step ``z' ~ q_trans(z' | z, u)``."""
+
+    z: torch.Tensor
+    """the next latent: a reparameterised draw, or the mean"""
+    loc: torch.Tensor
+    scale: torch.Tensor
+
+
+class Imagination(NamedTuple):
+    """Latent dynamics rolled under a policy (:meth:`MultiLevelDVBF.imagine`)."""
+
+    z: torch.Tensor
+    """``[*B, H + 1, d_z]``: the start latent, then the latent after each action"""
+    action: torch.Tensor
+    """``[*B, H, d_u]``: ``action[..., t, :]`` taken at ``z[..., t, :]``"""
+
+
+class Report(NamedTuple):
+    """Open-loop predictions beside the truth (:meth:`MultiLevelDVBF.report`), each
+    ``[B, H, *obs_shape]`` floats (frames in [0, 1])."""
+
+    truth: torch.Tensor
+    prediction: torch.Tensor
+    error: torch.Tensor
+    """``prediction - truth``"""
+
+
 class ELBOTerms(NamedTuple):
     """Per-step averages (over batch and time) of the multi-level ELBO's terms, in nats."""
 
@@ -107,8 +158,35 @@ class ELBOTerms(NamedTuple):
     """``KL(q(y_t | x_t) || p(y_t | z_t))``"""
 
 
+class ELBO(NamedTuple):
+    """What :meth:`MultiLevelDVBF.elbo` gives: the terms and the posterior draws they used."""
+
+    terms: ELBOTerms
+    z: torch.Tensor
+    """the posterior draws (or means) ``[B, T, d_z]``"""
+
+
 class MultiLevelDVBF(nn.Module):
     """The world model: filter, predict, imagine, report -- over plain tensors.
+
+    The surface, by what a reader does with it:
+
+    * **filter** a ``[B, T]`` batch into posteriors (:meth:`filter`; its parts :meth:`encode`
+      ``q(y|x)``, :meth:`initial_state` ``q_init``, :meth:`filter_y` the z-level, :meth:`fuse`
+      one fusion step);
+    * **predict** open loop from a filtered context (:meth:`predict`, the MSE-30 protocol);
+    * **imagine** latent futures under a policy (:meth:`imagine`; its parts
+      :meth:`transition_step` and :meth:`rollout` for open-loop actions; :meth:`decode`
+      back to observations);
+    * **report** true frames, open-loop predictions and their error (:meth:`report`);
+    * the **loss** terms of the ELBO (:meth:`elbo`, :meth:`elbo_terms`) and the parameter
+      groups ψ and task (:meth:`psi_named_parameters`, :meth:`task_named_parameters`);
+    * **TorchRL faces** (``TensorDictModule`` wrappers over the same parameters):
+      :meth:`filter_module`, :meth:`transition_module` (what
+      :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv` steps with, and the
+      ``dynamics`` of a :class:`torchrl.modules.WorldModel`), :meth:`decoder_module`.
+
+    Every return value with more than one tensor is a ``NamedTuple``.
 
     Args:
         config: sizes (:class:`WorldModelConfig`).
@@ -121,6 +199,8 @@ class MultiLevelDVBF(nn.Module):
         torch.Size([5, 20, 4])
         >>> wm.predict(x, u).shape  # filter 3 steps, then predict the other 17 open loop
         torch.Size([5, 17, 2])
+        >>> wm.imagine(out.z[:, -1], lambda z: torch.tanh(z[..., :1]), horizon=15).z.shape
+        torch.Size([5, 16, 4])
     """
 
     def __init__(self, config: WorldModelConfig):
@@ -143,6 +223,7 @@ class MultiLevelDVBF(nn.Module):
         self.transition = Transition(c.d_z, c.action_dim, c.transition_hidden, c.min_scale)
         self.initial_net = GaussianMLP(c.k_init * c.d_y, c.d_z, c.init_hidden,
                                        min_scale=c.min_scale)
+        set_mlp_precision(self, c.mlp_precision)
 
     # -- parameter groups ---------------------------------------------------------------------
     def psi_named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
@@ -170,16 +251,16 @@ class MultiLevelDVBF(nn.Module):
         return len(self.config.obs_shape)
 
     # -- inference ----------------------------------------------------------------------------
-    def encode(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode(self, x: torch.Tensor) -> Gaussian:
         """``q(y | x)`` for observations of any batch shape."""
-        return self.y_encoder(self.preprocess(x))
+        return Gaussian(*self.y_encoder(self.preprocess(x)))
 
-    def initial_state(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def initial_state(self, y: torch.Tensor) -> Gaussian:
         """``q_init(z_1 | y_{1:k})`` from the first k auxiliary observations ``y[:, :k]``."""
         k = self.config.k_init
         if y.shape[-2] < k:
             raise ValueError(f"the initial network needs {k} observations, got {y.shape[-2]}")
-        return self.initial_net(y[..., :k, :].flatten(-2))
+        return Gaussian(*self.initial_net(y[..., :k, :].flatten(-2)))
 
     def filter(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
                ) -> FilterOutput:
@@ -198,11 +279,8 @@ class MultiLevelDVBF(nn.Module):
         return FilterOutput(y_loc, y_scale, y, z_loc, z_scale, z, prior_loc, prior_scale)
 
     def filter_y(self, y: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
-                 ) -> tuple[torch.Tensor, ...]:
-        """The z-level of :meth:`filter` from auxiliary observations ``y`` ``[B, T, d_y]``.
-
-        Returns ``(z_loc, z_scale, z, prior_loc, prior_scale)``, each ``[B, T, d_z]``.
-        """
+                 ) -> LatentFilterOutput:
+        """The z-level of :meth:`filter` from auxiliary observations ``y`` ``[B, T, d_y]``."""
         meas_loc, meas_scale = self.z_encoder(y)  # q_meas for all steps at once
         z_loc, z_scale = self.initial_state(y)
         z = sample(z_loc, z_scale) if sample_latents else z_loc
@@ -215,14 +293,15 @@ class MultiLevelDVBF(nn.Module):
             locs.append(z_loc), scales.append(z_scale), zs.append(z)
             prior_locs.append(p_loc), prior_scales.append(p_scale)
         stack = lambda seq: torch.stack(seq, dim=1)  # noqa: E731
-        return (stack(locs), stack(scales), stack(zs), stack(prior_locs), stack(prior_scales))
+        return LatentFilterOutput(stack(locs), stack(scales), stack(zs), stack(prior_locs),
+                                  stack(prior_scales))
 
     def fuse(self, y: torch.Tensor, z_prev: torch.Tensor, action_prev: torch.Tensor
-             ) -> tuple[torch.Tensor, torch.Tensor]:
+             ) -> Gaussian:
         """One fusion step ``q(z_t) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``."""
         p_loc, p_scale = self.transition(z_prev, action_prev)
         m_loc, m_scale = self.z_encoder(y)
-        return product_of_gaussians(m_loc, m_scale, p_loc, p_scale)
+        return Gaussian(*product_of_gaussians(m_loc, m_scale, p_loc, p_scale))
 
     # -- generation ---------------------------------------------------------------------------
     def decode(self, z: torch.Tensor, *, sample_y: bool = False) -> torch.Tensor:
@@ -231,17 +310,40 @@ class MultiLevelDVBF(nn.Module):
         return self.x_decoder(sample(y_loc, y_scale) if sample_y else y_loc)
 
     def transition_step(self, z: torch.Tensor, action: torch.Tensor, *, sample_next: bool = True
-                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """One latent step ``z' ~ q_trans(z' | z, u)``: returns ``(z', loc, scale)``."""
+                        ) -> TransitionStep:
+        """One latent step ``z' ~ q_trans(z' | z, u)`` (Eq. 2.11): a draw, or the mean."""
         loc, scale = self.transition(z, action)
-        return (sample(loc, scale) if sample_next else loc), loc, scale
+        return TransitionStep(sample(loc, scale) if sample_next else loc, loc, scale)
+
+    def imagine(self, z: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
+                horizon: int, *, sample_next: bool = True) -> Imagination:
+        """Latent futures under a closed-loop policy: ``u_t = policy(z_t)``, ``z_{t+1} ~
+        q_trans(z_{t+1} | z_t, u_t)`` for ``t < horizon`` (thesis §2.4.4, the imagined
+        rollouts of Algorithm 1).
+
+        Args:
+            z: start latents ``[*B, d_z]`` (e.g. posterior draws).
+            policy: maps latents ``[*B, d_z]`` to actions ``[*B, d_u]``.
+            horizon: steps H.
+            sample_next: draw each next latent (reparameterised) or follow the mean.
+
+        Returns:
+            :class:`Imagination` with ``z`` ``[*B, H + 1, d_z]`` and ``action`` ``[*B, H, d_u]``.
+        """
+        zs, actions = [z], []
+        for _ in range(int(horizon)):
+            u = policy(z)
+            z = self.transition_step(z, u, sample_next=sample_next).z
+            zs.append(z), actions.append(u)
+        time = z.dim() - 1
+        return Imagination(torch.stack(zs, dim=time), torch.stack(actions, dim=time))
 
     def rollout(self, z: torch.Tensor, actions: torch.Tensor, *, sample_next: bool = False
                 ) -> torch.Tensor:
         """Latents ``[B, H, d_z]`` after applying ``actions[:, 0..H-1]`` from ``z`` (open loop)."""
         out = []
         for t in range(actions.shape[1]):
-            z = self.transition_step(z, actions[:, t], sample_next=sample_next)[0]
+            z = self.transition_step(z, actions[:, t], sample_next=sample_next).z
             out.append(z)
         return torch.stack(out, dim=1)
 
@@ -269,17 +371,30 @@ class MultiLevelDVBF(nn.Module):
         z = self.rollout(out.z_loc[:, -1], action[:, context - 1:context - 1 + horizon])
         return self.decode(z)
 
+    @torch.no_grad()
+    def report(self, x: torch.Tensor, action: torch.Tensor, context: int | None = None
+               ) -> Report:
+        """True observations, open-loop predictions (:meth:`predict`) and their error, side
+        by side, as DreamerV3's ``report``. Arguments as :meth:`predict`; ``x`` must hold the
+        ``context + H`` observations that are predicted."""
+        context = self.config.k_init if context is None else int(context)
+        prediction = self.predict(x, action, context)
+        horizon = prediction.shape[1]
+        if x.shape[1] < context + horizon:
+            raise ValueError(f"report needs {context + horizon} observations, got {x.shape[1]}")
+        truth = self.preprocess(x[:, context:context + horizon])
+        return Report(truth, prediction, prediction - truth)
+
     # -- the loss terms -----------------------------------------------------------------------
-    def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
-                   return_latents: bool = False):
-        """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step.
+    def elbo(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True) -> ELBO:
+        """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step, and the
+        posterior latents they were computed on.
 
         Reconstruction goes through the whole latent path ``x → y → z → ŷ → x̂`` with
         ``ŷ ~ p(y | z)``, so that it trains ψ too (the initial phase of REWO relies on it). With
         ``p(y | z)`` also serving as the auxiliary reverse model of ``q(y | x)``, ``-(rec + kl_z +
         kl_y)`` is a lower bound of ``log p(x_{1:T} | u_{1:T}) / T`` (docs/method.md).
-        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate);
-        ``return_latents=True`` returns ``(terms, z)`` with the posterior draws ``z``.
+        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate).
         """
         target = self.preprocess(x)  # once: filter's own preprocess is then a no-op
         out = self.filter(target, action, sample_latents=sample_latents)
@@ -291,8 +406,14 @@ class MultiLevelDVBF(nn.Module):
         kl_z = torch.cat([kl_to_standard_normal(out.z_loc[:, :1], out.z_scale[:, :1]),
                           kl_diag_gaussians(out.z_loc[:, 1:], out.z_scale[:, 1:],
                                             out.prior_loc[:, 1:], out.prior_scale[:, 1:])], dim=1)
-        terms = ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean())
-        return (terms, out.z) if return_latents else terms
+        return ELBO(ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean()), out.z)
+
+    def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
+                   return_latents: bool = False) -> ELBOTerms | ELBO:
+        """The terms of :meth:`elbo` alone. ``return_latents=True`` is kept for old callers:
+        it returns the whole :class:`ELBO` ``(terms, z)``; call :meth:`elbo` instead."""
+        out = self.elbo(x, action, sample_latents=sample_latents)
+        return out if return_latents else out.terms
 
 
     # -- TorchRL faces ------------------------------------------------------------------------
@@ -307,22 +428,64 @@ class MultiLevelDVBF(nn.Module):
         return TensorDictModule(_Face(self, "filter"), in_keys=[obs_key, "action"],
                                 out_keys=FILTER_OUT_KEYS)
 
-    def transition_module(self) -> TensorDictModule:
-        """One latent step as a ``TensorDictModule``: in_keys ``"z"``, ``"action"``; out_keys
-        ``("next", "z")`` (a draw), ``("next", "z_loc")``, ``("next", "z_scale")``."""
-        return TensorDictModule(_Face(self, "transition_step"), in_keys=["z", "action"],
-                                out_keys=[("next", "z"), ("next", "z_loc"), ("next", "z_scale")])
+    def transition_module(self, latent_key: NestedKey = "z", *,
+                          default_interaction_type: ExplorationType = ExplorationType.RANDOM
+                          ) -> TensorDictModule:
+        """One latent step as a ``TensorDictModule`` in TorchRL's ``("next", ...)`` layout: the
+        ``dynamics`` of a :class:`torchrl.modules.WorldModel` and the step of
+        :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv`.
 
-    def decoder_module(self, obs_key: str = "observation") -> TensorDictModule:
-        """``z`` → the mean observation, as a ``TensorDictModule``: in_keys ``"z"``; out_keys
-        ``("reconstruction", obs_key)`` (floats; frames in [0, 1])."""
-        return TensorDictModule(_Face(self, "decode"), in_keys=["z"],
+        in_keys: ``latent_key``, ``"action"``. out_keys: ``("next", latent_key)``, and
+        ``("next", latent_key + "_loc")``, ``("next", latent_key + "_scale")`` (the Gaussian).
+        The next latent follows :func:`~torchrl.envs.utils.exploration_type`: a draw under
+        ``RANDOM``, the mean under ``DETERMINISTIC`` / ``MODE`` / ``MEAN``, and
+        ``default_interaction_type`` when none is set (TorchRL's convention for probabilistic
+        modules).
+        """
+        out_keys = [("next", *_as_tuple(latent_key)),
+                    ("next", *_suffixed(latent_key, "_loc")),
+                    ("next", *_suffixed(latent_key, "_scale"))]
+        return TensorDictModule(TransitionFace(self, default_interaction_type),
+                                in_keys=[latent_key, "action"], out_keys=out_keys)
+
+    def decoder_module(self, obs_key: str = "observation", latent_key: NestedKey = "z"
+                       ) -> TensorDictModule:
+        """``z`` → the mean observation, as a ``TensorDictModule``: in_keys ``latent_key``;
+        out_keys ``("reconstruction", obs_key)`` (floats; frames in [0, 1])."""
+        return TensorDictModule(_Face(self, "decode"), in_keys=[latent_key],
                                 out_keys=[("reconstruction", obs_key)])
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return key if isinstance(key, tuple) else (key,)
+
+
+def _suffixed(key: NestedKey, suffix: str) -> tuple[str, ...]:
+    *head, leaf = _as_tuple(key)
+    return (*head, leaf + suffix)
 
 
 FILTER_OUT_KEYS = [("posterior", "y_loc"), ("posterior", "y_scale"), ("posterior", "y"),
                    ("posterior", "z_loc"), ("posterior", "z_scale"), ("posterior", "z"),
                    ("prior", "z_loc"), ("prior", "z_scale")]
+
+
+class TransitionFace(nn.Module):
+    """``forward(z, u)`` = :meth:`MultiLevelDVBF.transition_step`, drawing or not by the
+    current exploration type (see :meth:`MultiLevelDVBF.transition_module`)."""
+
+    def __init__(self, world_model: MultiLevelDVBF,
+                 default_interaction_type: ExplorationType = ExplorationType.RANDOM):
+        super().__init__()
+        self.world_model = world_model
+        self.default_interaction_type = ExplorationType(default_interaction_type)
+
+    def samples(self) -> bool:
+        """Whether a step now draws (``RANDOM``) or takes the mean (any other type)."""
+        return (exploration_type() or self.default_interaction_type) is ExplorationType.RANDOM
+
+    def forward(self, z: torch.Tensor, action: torch.Tensor) -> TransitionStep:
+        return self.world_model.transition_step(z, action, sample_next=self.samples())
 
 
 class _Face(nn.Module):

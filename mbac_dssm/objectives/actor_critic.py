@@ -23,12 +23,18 @@ class ImaginedActorCriticLoss(LossModule):
     back-propagating through the learnt dynamics; the critic regresses on them.
 
     Returns ``loss_actor``, ``loss_value`` and detached ``imagined_reward`` (mean per step),
-    ``lambda_return``, ``state_value`` and ``action_scale``.
+    ``lambda_return``, ``state_value``, ``entropy`` and ``action_scale``.
+
+    With ``fast_imagination`` (default) and an env that offers ``fast_rollout`` (as
+    :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv` does), the H steps are rolled
+    as tensors in one loop instead of ``env.rollout``: the same trajectory, the same numbers,
+    less per-step overhead. Other envs are rolled out with ``env.rollout``.
 
     Args:
-        actor: TorchRL probabilistic actor reading ``"z"`` (sampled with ``ExplorationType.RANDOM``).
-        critic: ``ValueOperator`` reading ``"z"``, writing ``"state_value"``. A target copy is
-            created (``target_value_network_params``); update it with
+        actor: TorchRL probabilistic actor reading the latent (sampled with
+            ``ExplorationType.RANDOM``).
+        critic: ``ValueOperator`` reading the latent, writing ``"state_value"``. A target copy
+            is created (``target_value_network_params``); update it with
             :class:`torchrl.objectives.SoftUpdate`.
         imagined_env: e.g. :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv`.
         horizon: imagination steps H.
@@ -36,11 +42,19 @@ class ImaginedActorCriticLoss(LossModule):
         entropy_coef: η of the actor's entropy bonus ``-η E[log π(u | z)]`` (as DreamerV2/V3);
             it keeps the policy exploring while the (sparse) reward gives no gradient. Needs an
             actor that writes ``action_log_prob``.
+        fast_imagination: roll imagination as tensors when the env offers ``fast_rollout``.
 
     Example:
-        >>> loss = ImaginedActorCriticLoss(actor, critic, env, horizon=15)    # doctest: +SKIP
-        >>> out = loss(TensorDict(z=posterior_z, batch_size=[N]))
+        >>> from mbac_dssm.agents.imagined_env import LatentImaginationEnv
+        >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+        >>> from mbac_dssm.modules.agent import make_actor, make_critic, make_reward_module
+        >>> wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_z=4))
+        >>> env = LatentImaginationEnv(wm, make_reward_module(4, 1))
+        >>> loss = ImaginedActorCriticLoss(make_actor(4, env.action_spec), make_critic(4), env,
+        ...                                horizon=15)
+        >>> out = loss(TensorDict(z=torch.randn(8, 4), batch_size=[8]))
         >>> (out["loss_actor"] + out["loss_value"]).backward()
+        >>> loss.set_keys(state=("posterior", "z"))  # read the starts where DVBFLoss writes them
     """
 
     @dataclass
@@ -48,17 +62,21 @@ class ImaginedActorCriticLoss(LossModule):
         """Keys of the input and of the imagined trajectories.
 
         Attributes:
-            state: the latent start states in the input TensorDict (any batch shape). Inside
-                imagination (the env, the actor, the critic) the latent is always ``"z"``.
+            state: the latent start states in the input TensorDict (any batch shape).
+            latent: the latent inside imagination (the env's ``latent_key``, what the actor and
+                the critic read); the start states are written there.
             reward: the imagined reward (under ``"next"``).
             value: the critic's output.
             log_prob: the actor's log-probability of its sampled action.
+            action_scale: the actor's scale, reported as ``action_scale``.
             done, terminated: flags of the imagined steps (never set).
         """
 
         state: NestedKey = "z"
+        latent: NestedKey = "z"
         reward: NestedKey = "reward"
         log_prob: NestedKey = "action_log_prob"
+        action_scale: NestedKey = "scale"
         value: NestedKey = "state_value"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -73,7 +91,7 @@ class ImaginedActorCriticLoss(LossModule):
 
     def __init__(self, actor: TensorDictModule, critic: TensorDictModule, imagined_env: EnvBase,
                  *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95,
-                 entropy_coef: float = 0.0):
+                 entropy_coef: float = 0.0, fast_imagination: bool = True):
         super().__init__()
         self.actor_network = actor
         self.convert_to_functional(critic, "value_network", create_target_params=True)
@@ -81,6 +99,7 @@ class ImaginedActorCriticLoss(LossModule):
         self.horizon = int(horizon)
         self.gamma, self.lmbda = float(gamma), float(lmbda)
         self.entropy_coef = float(entropy_coef)
+        self.fast_imagination = bool(fast_imagination)
         self.make_value_estimator(ValueEstimators.TDLambda, gamma=self.gamma, lmbda=self.lmbda)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -103,16 +122,20 @@ class ImaginedActorCriticLoss(LossModule):
     def _values(self, states: TensorDictBase, target: bool) -> torch.Tensor:
         params = self.target_value_network_params if target else self.value_network_params
         with params.to_module(self.value_network):
-            return self.value_network(states.select("z").clone(False)).get(self.tensor_keys.value)
+            inputs = states.select(*self.value_network.in_keys).clone(False)
+            return self.value_network(inputs).get(self.tensor_keys.value)
 
     def imagine(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``[N, H]`` imagined steps from the (flattened, detached) start latents."""
         z = tensordict.get(self.tensor_keys.state).detach()
-        start = TensorDict(z=z.reshape(-1, z.shape[-1]), batch_size=[z[..., 0].numel()])
-        with hold_out_net(self.imagined_env), set_exploration_type(ExplorationType.RANDOM):
-            start = self.imagined_env.reset(start)
-            return self.imagined_env.rollout(self.horizon, policy=self.actor_network,
-                                             auto_reset=False, tensordict=start)
+        start = TensorDict({self.tensor_keys.latent: z.reshape(-1, z.shape[-1])},
+                           batch_size=[z[..., 0].numel()])
+        env = self.imagined_env
+        with hold_out_net(env), set_exploration_type(ExplorationType.RANDOM):
+            if self.fast_imagination and hasattr(env, "fast_rollout"):
+                return env.fast_rollout(self.horizon, self.actor_network, start)
+            return env.rollout(self.horizon, policy=self.actor_network, auto_reset=False,
+                               tensordict=env.reset(start))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         traj = self.imagine(tensordict)
@@ -123,7 +146,7 @@ class ImaginedActorCriticLoss(LossModule):
         discount = discount.cumprod(dim=1)
         loss_actor = -(discount * lambda_return).mean()
         log_prob = traj.get(self.tensor_keys.log_prob, None)
-        entropy = -log_prob.mean() if log_prob is not None else torch.tensor(float("nan"))
+        entropy = -log_prob.mean() if log_prob is not None else _mean_or_nan(None)
         if self.entropy_coef:
             if log_prob is None:
                 raise KeyError(f"entropy_coef > 0 needs {self.tensor_keys.log_prob!r} from the "
@@ -137,6 +160,9 @@ class ImaginedActorCriticLoss(LossModule):
             "lambda_return": lambda_return.mean().detach(),
             "state_value": value.mean().detach(),
             "entropy": entropy.detach(),
-            "action_scale": traj.get("scale").mean().detach() if "scale" in traj.keys()
-            else torch.tensor(float("nan")),
+            "action_scale": _mean_or_nan(traj.get(self.tensor_keys.action_scale, None)),
         }, batch_size=[])
+
+
+def _mean_or_nan(x: torch.Tensor | None) -> torch.Tensor:
+    return x.mean().detach() if x is not None else torch.tensor(float("nan"))
