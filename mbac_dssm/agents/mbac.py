@@ -28,6 +28,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.envs import DeviceCastTransform, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
@@ -44,6 +45,7 @@ from mbac_dssm.envs import get_task, make_env, standard_episode_steps
 from mbac_dssm.envs.policies import UniformRandomPolicy
 from mbac_dssm.evaluation.rollouts import evaluate_policy
 from mbac_dssm.modules.agent import make_actor, make_critic, make_reward_module
+from mbac_dssm.modules.networks import set_mlp_precision
 from mbac_dssm.objectives.actor_critic import ImaginedActorCriticLoss
 from mbac_dssm.objectives.reward import RewardModelLoss
 
@@ -57,6 +59,10 @@ class MBACConfig(WorldModelTrainingConfig):
     """frame convolutions: float32, bfloat16 (autocast; weights and losses stay float32), or
     auto: bfloat16 on a CPU with native AVX-512 BF16 (more updates in the same minutes),
     float32 elsewhere"""
+    mlp_precision: Literal["auto", "float32", "bfloat16"] = "auto"
+    """the MLPs' matmuls (world model, reward, actor, critic): float32, bfloat16 (autocast;
+    weights, Gaussians and losses stay float32), or auto: bfloat16 where the CPU has native
+    AVX-512 BF16 (or on a GPU), float32 elsewhere"""
     agent_from: str | None = None
     """MBAC checkpoint whose actor and critic are loaded (the -Agent runs of Figure 5.9)"""
     out: str | None = None
@@ -171,6 +177,7 @@ class MBACAgent:
         self.agent = LatentAgent(cfg.d_z, action_spec, reward_hidden=cfg.reward_hidden,
                                  actor_hidden=cfg.actor_hidden, critic_hidden=cfg.critic_hidden,
                                  reward_range=reward_range).to(cfg.device)
+        set_mlp_precision(self.agent, cfg.mlp_precision)
         if cfg.agent_from:
             self._load_actor_critic(load_checkpoint(cfg.agent_from))
         self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
@@ -197,12 +204,12 @@ class MBACAgent:
         noise = (AdditiveGaussianModule(action_spec, sigma_init=cfg.expl_noise,
                                         sigma_end=cfg.expl_noise, annealing_num_steps=1)
                  if cfg.expl_noise > 0 else None)
-        self.acting_env = acting_env(self.env, self.world_model)
+        self.acting_env = acting_env(self._on_model_device(self.env), self.world_model)
         self.explore_policy = acting_policy(self.world_model, self.agent.actor, self.obs_key,
                                             noise)
         self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
-        self.eval_env = acting_env(self._make_env(cfg.seed + 1000, self.eval_len),
-                                   self.world_model)
+        self.eval_env = acting_env(self._on_model_device(
+            self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)
         self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
         self.replay = make_replay_buffer(self.out / "replay", cfg.buffer_size, cfg.seq_len)
         self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
@@ -213,6 +220,14 @@ class MBACAgent:
     def _make_env(self, seed: int, steps: int, **kwargs):
         return make_env(self.cfg.env, action_repeat=self.cfg.action_repeat, max_steps=steps,
                         seed=seed, **kwargs)
+
+    def _on_model_device(self, env):
+        """``env`` (simulated on the CPU) with its outputs on the model's device and the actions
+        cast back, so that the filter and the actor run where their weights are."""
+        device = torch.device(self.cfg.device)
+        if device == env.device:
+            return env
+        return TransformedEnv(env, DeviceCastTransform(device, env.device))
 
     def _load_actor_critic(self, ckpt: dict) -> None:
         state = ckpt.get("agent")
@@ -254,7 +269,9 @@ class MBACAgent:
 
         return Collector(self.acting_env, self.explore_policy,
                          frames_per_batch=self.cfg.traj_len, total_frames=-1,
-                         reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM)
+                         reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                         env_device=self.acting_env.device, policy_device=self.cfg.device,
+                         storing_device="cpu")
 
     def add_trajectory(self, rollout: TensorDictBase) -> None:
         """Store one collected trajectory in the replay buffer."""

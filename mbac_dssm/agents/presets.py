@@ -22,7 +22,7 @@ from typing import Any, TypeVar
 
 import torch
 
-from mbac_dssm.modules.networks import resolve_conv_precision
+from mbac_dssm.modules.networks import resolve_conv_precision, resolve_precision
 
 T = TypeVar("T")
 
@@ -116,11 +116,12 @@ def mbac_preset(env: str, preset: str) -> dict:
 
 
 def _machine(partial) -> dict[str, Any]:
-    """``device``, ``preset`` and ``conv_precision`` with ``"auto"`` resolved for this machine."""
+    """``device``, ``preset`` and the precisions with ``"auto"`` resolved for this machine."""
     device = default_device() if partial.device == "auto" else partial.device
     preset = default_preset(device) if partial.preset == "auto" else partial.preset
-    conv = resolve_conv_precision(partial.conv_precision, device)
-    return dict(device=device, preset=preset, conv_precision=conv)
+    return dict(device=device, preset=preset,
+                conv_precision=resolve_conv_precision(partial.conv_precision, device),
+                mlp_precision=resolve_precision(partial.mlp_precision, device))
 
 
 def resolve_machine(cfg: T) -> T:

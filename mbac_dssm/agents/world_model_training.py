@@ -62,6 +62,9 @@ class WorldModelTrainingConfig:
     conv_precision: Literal["auto", "float32", "bfloat16"] = "float32"
     """frame convolutions: float32, bfloat16 (autocast; weights and losses stay float32), or
     auto: bfloat16 on a CPU with native AVX-512 BF16, float32 elsewhere"""
+    mlp_precision: Literal["auto", "float32", "bfloat16"] = "float32"
+    """the MLPs' matmuls: float32, bfloat16 (autocast; weights, Gaussians and losses stay
+    float32), or auto: bfloat16 where the CPU has native AVX-512 BF16 (or on a GPU)"""
     vector_hidden: tuple[int, ...] = (512, 512)
     """y-encoder and x-decoder widths for vector observations (Table B.1)"""
     z_hidden: tuple[int, ...] = (256, 256)
@@ -119,6 +122,7 @@ class WorldModelTrainingConfig:
             obs_shape=tuple(obs_shape), action_dim=action_dim, d_y=self.d_y, d_z=self.d_z,
             k_init=self.k_init, vector_hidden=self.vector_hidden,
             conv_channels=self.conv_channels, conv_precision=self.conv_precision,
+            mlp_precision=self.mlp_precision,
             z_hidden=self.z_hidden, y_dec_hidden=self.y_dec_hidden,
             transition_hidden=self.transition_hidden, init_hidden=self.init_hidden,
             obs_scale=self.obs_scale)

@@ -21,14 +21,61 @@ def _channels_last(x: torch.Tensor) -> torch.Tensor:
     return x.contiguous(memory_format=torch.channels_last)
 
 
-def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation=nn.ReLU) -> nn.Sequential:
+PRECISIONS: tuple[str, ...] = ("float32", "bfloat16")
+
+
+def native_bfloat16(device: str | torch.device = "cpu") -> bool:
+    """Whether bfloat16 matmuls and convolutions run natively: a CUDA device, or a CPU with
+    AVX-512 BF16 (and AMX, where present). Elsewhere bfloat16 is emulated and slower."""
+    if torch.device(device).type == "cuda":
+        return True
+    return bool(getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)())
+
+
+def resolve_precision(precision: str, device: str | torch.device = "cpu") -> str:
+    """``"auto"`` → ``"bfloat16"`` where :func:`native_bfloat16`, else ``"float32"``; other
+    values are checked and returned."""
+    if precision == "auto":
+        return "bfloat16" if native_bfloat16(device) else "float32"
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of "
+                         f"{['auto', *PRECISIONS]}")
+    return precision
+
+
+class MLP(nn.Sequential):
+    """``Linear → act`` layers, optionally under bfloat16 autocast (weights, gradients and the
+    float32 output stay float32; only the matmuls run in bfloat16). ``precision`` is an
+    attribute, set for a whole model with :func:`set_mlp_precision`."""
+
+    precision: str = "float32"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.precision == "float32":
+            return super().forward(x)
+        with torch.autocast(x.device.type, dtype=torch.bfloat16):
+            return super().forward(x).float()
+
+
+def mlp(in_dim: int, out_dim: int, hidden: Sequence[int], activation=nn.ReLU) -> MLP:
     """``Linear → act`` for each hidden width, then a last ``Linear``."""
     layers: list[nn.Module] = []
     for width in hidden:
         layers += [nn.Linear(in_dim, width), activation()]
         in_dim = width
     layers.append(nn.Linear(in_dim, out_dim))
-    return nn.Sequential(*layers)
+    return MLP(*layers)
+
+
+def set_mlp_precision(module: nn.Module, precision: str) -> nn.Module:
+    """Run every :class:`MLP` inside ``module`` in ``precision`` (``"float32"`` or
+    ``"bfloat16"``); returns ``module``."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {list(PRECISIONS)}")
+    for m in module.modules():
+        if isinstance(m, MLP):
+            m.precision = precision
+    return module
 
 
 class GaussianMLP(nn.Module):
@@ -76,8 +123,8 @@ def resolve_conv_precision(precision: str, device: str | torch.device = "cpu") -
     per pixel update), ``"float32"`` elsewhere (emulated bfloat16 is slower); other values are
     checked and returned."""
     if precision == "auto":
-        native = getattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)()
-        return "bfloat16" if torch.device(device).type == "cpu" and native else "float32"
+        native = native_bfloat16(device) and torch.device(device).type == "cpu"
+        return "bfloat16" if native else "float32"
     if precision not in CONV_PRECISIONS:
         raise ValueError(f"unknown conv precision {precision!r}; choose one of "
                          f"{['auto', *CONV_PRECISIONS]}")
