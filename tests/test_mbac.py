@@ -263,3 +263,27 @@ def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(
     assert log.count("$ ") == 1
     with pytest.raises(SystemExit, match="unknown methods"):
         compare.main(dataclasses.replace(cfg, methods=("sac",)))
+
+
+def test_return_normalisation_scales_the_actor_loss_by_the_percentile_range():
+    wm = world_model((2,), d_z=3)
+    env = LatentImaginationEnv(wm, make_reward_module(3, 1))
+    actor, critic = make_actor(3, env.action_spec), make_critic(3)
+    plain = ImaginedActorCriticLoss(actor, critic, env, horizon=5)
+    normed = ImaginedActorCriticLoss(actor, critic, env, horizon=5, return_norm=True,
+                                     return_norm_decay=0.5)
+    normed.load_state_dict(plain.state_dict(), strict=False)
+    returns = torch.tensor([[0.0, 10.0, 20.0, 30.0]]).repeat(50, 1)
+    spread = torch.quantile(returns.flatten(), torch.tensor([0.05, 0.95]))
+    first = normed._return_scale(returns)
+    assert float(first) == pytest.approx(float(spread[1] - spread[0]))
+    small = normed._return_scale(0.01 * returns)  # EMA with decay 0.5, then the floor of 1
+    assert float(small) == pytest.approx(max(1.0, 0.5 * float(first) + 0.5 * 0.3), rel=1e-4)
+    assert plain._return_scale(returns) == 1.0
+    z = TensorDict(z=torch.randn(16, 3), batch_size=[16])
+    torch.manual_seed(1)
+    a = plain(z)
+    torch.manual_seed(1)
+    b = normed(z)
+    scale = float(b["return_range"].clamp(min=1.0))
+    torch.testing.assert_close(b["loss_actor"], a["loss_actor"] / scale)

@@ -114,6 +114,11 @@ class MBACConfig(WorldModelTrainingConfig):
     reward_bound: bool = True
     """squash the reward model into the env's range, [0, action repeat] per decision (DMC
     rewards are in [0, 1] per control step); off: an unbounded regression"""
+    actor_critic_updates: int = 1
+    """actor-critic steps per world-model step (each from its own draw of imagination starts)"""
+    return_norm: bool = False
+    """scale the actor's λ-returns by max(1, their 5-95 percentile range), as DreamerV3 (off:
+    the thesis' objective)"""
     entropy_coef: float = 1e-3
     """η of the actor's entropy bonus (keeps exploring while the sparse reward is unseen)"""
     target_tau: float = 0.01
@@ -193,7 +198,8 @@ class MBACAgent:
                                              device=cfg.device)
         ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
                                           horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
-                                          entropy_coef=cfg.entropy_coef)
+                                          entropy_coef=cfg.entropy_coef,
+                                          return_norm=cfg.return_norm)
         self.ac_trainer = ActorCriticTrainer(ac_loss, lr_actor=cfg.lr_actor,
                                              lr_critic=cfg.lr_critic,
                                              grad_clip=cfg.ac_grad_clip,
@@ -294,7 +300,8 @@ class MBACAgent:
         batch = self.loader.sample()
         logs = self.model_trainer.step(batch)
         if train_agent:
-            logs.update(self.ac_trainer.step(self.imagination_starts(batch)))
+            for _ in range(self.cfg.actor_critic_updates):
+                logs.update(self.ac_trainer.step(self.imagination_starts(batch)))
         self.counters["updates"] += 1
         return logs
 

@@ -43,6 +43,9 @@ class ImaginedActorCriticLoss(LossModule):
             it keeps the policy exploring while the (sparse) reward gives no gradient. Needs an
             actor that writes ``action_log_prob``.
         fast_imagination: roll imagination as tensors when the env offers ``fast_rollout``.
+        return_norm: divide the actor's λ-returns by ``max(1, S)``, S an exponential moving
+            average (``return_norm_decay``) of their 5th-to-95th percentile range (DreamerV3);
+            off: the thesis' plain objective. ``S`` is logged as ``return_range``.
 
     Example:
         >>> from mbac_dssm.agents.imagined_env import LatentImaginationEnv
@@ -91,7 +94,8 @@ class ImaginedActorCriticLoss(LossModule):
 
     def __init__(self, actor: TensorDictModule, critic: TensorDictModule, imagined_env: EnvBase,
                  *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95,
-                 entropy_coef: float = 0.0, fast_imagination: bool = True):
+                 entropy_coef: float = 0.0, fast_imagination: bool = True,
+                 return_norm: bool = False, return_norm_decay: float = 0.99):
         super().__init__()
         self.actor_network = actor
         self.convert_to_functional(critic, "value_network", create_target_params=True)
@@ -100,6 +104,8 @@ class ImaginedActorCriticLoss(LossModule):
         self.gamma, self.lmbda = float(gamma), float(lmbda)
         self.entropy_coef = float(entropy_coef)
         self.fast_imagination = bool(fast_imagination)
+        self.return_norm, self.return_norm_decay = bool(return_norm), float(return_norm_decay)
+        self.register_buffer("return_range", torch.tensor(float("nan")))
         self.make_value_estimator(ValueEstimators.TDLambda, gamma=self.gamma, lmbda=self.lmbda)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -125,6 +131,21 @@ class ImaginedActorCriticLoss(LossModule):
             inputs = states.select(*self.value_network.in_keys).clone(False)
             return self.value_network(inputs).get(self.tensor_keys.value)
 
+    @torch.no_grad()
+    def _return_scale(self, lambda_return: torch.Tensor) -> torch.Tensor | float:
+        """``max(1, EMA of P95 − P5 of the λ-returns)`` with ``return_norm`` (DreamerV3's
+        normalisation: the actor's gradient keeps one scale, and the entropy bonus one weight
+        against it, whether the sparse reward has been found yet or not), else 1."""
+        if not self.return_norm:
+            return 1.0
+        spread = _percentile_range(lambda_return)
+        if torch.isnan(self.return_range):
+            self.return_range.copy_(spread)
+        else:
+            decay = self.return_norm_decay
+            self.return_range.mul_(decay).add_((1 - decay) * spread)
+        return self.return_range.clamp(min=1.0)
+
     def imagine(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``[N, H]`` imagined steps from the (flattened, detached) start latents."""
         z = tensordict.get(self.tensor_keys.state).detach()
@@ -144,7 +165,7 @@ class ImaginedActorCriticLoss(LossModule):
         discount = torch.full_like(lambda_return, self.gamma)
         discount[:, 0] = 1.0
         discount = discount.cumprod(dim=1)
-        loss_actor = -(discount * lambda_return).mean()
+        loss_actor = -(discount * lambda_return / self._return_scale(lambda_return)).mean()
         log_prob = traj.get(self.tensor_keys.log_prob, None)
         entropy = -log_prob.mean() if log_prob is not None else _mean_or_nan(None)
         if self.entropy_coef:
@@ -160,8 +181,15 @@ class ImaginedActorCriticLoss(LossModule):
             "lambda_return": lambda_return.mean().detach(),
             "state_value": value.mean().detach(),
             "entropy": entropy.detach(),
+            "return_range": self.return_range.clone(),
             "action_scale": _mean_or_nan(traj.get(self.tensor_keys.action_scale, None)),
         }, batch_size=[])
+
+
+def _percentile_range(x: torch.Tensor) -> torch.Tensor:
+    """``P95 − P5`` of ``x``'s entries (DreamerV3's return scale)."""
+    q = torch.quantile(x.detach().flatten().float(), torch.tensor([0.05, 0.95], device=x.device))
+    return q[1] - q[0]
 
 
 def _mean_or_nan(x: torch.Tensor | None) -> torch.Tensor:

@@ -138,12 +138,13 @@ class Progress:
         self.bar.update(agent.env_steps - self.bar.n)
         if agent.env_steps >= self.next_eval and agent.updates > 0:
             self.evaluated()
-            self.next_eval += agent.cfg.eval_every
 
     def evaluated(self) -> None:
         agent = self.agent
         agent.counters["wall_s"] = self.clock()
         row = agent.evaluate()
+        every = agent.cfg.eval_every
+        self.next_eval = (agent.env_steps // every + 1) * every
         for k, v in row.items():
             self.logger.log_scalar(f"eval/{k}", v, step=row["env_steps"])
         self.postfix["ret"] = f"{row['return_standard']:.0f}"

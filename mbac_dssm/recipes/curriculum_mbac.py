@@ -1,0 +1,98 @@
+"""The thesis' curriculum end to end (§5.2): a state-pendulum MBAC base, then pixel MBAC from it.
+
+1. Model-based actor-critic on the raw-state pendulum (angles, no velocity): the base task. Its
+   final checkpoint carries ψ* and the Fisher F of its world model.
+2. Model-based actor-critic on the pixel pendulum with ``--method bu`` from that checkpoint: ψ is
+   loaded and the Bayesian-update constraint keeps it near ψ* while the new pixel encoder and
+   decoder learn (and optionally ``--agent-from`` the state agent's actor and critic).
+
+Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/state`` and
+``<out>/pixels``. A finished stage (its ``summary.json``) is reused and a killed one resumed
+when the command is repeated::
+
+    python recipes/curriculum_mbac.py --out runs/curriculum
+    python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 25 --pixel-minutes 30
+
+``<out>/summary.json`` holds the pixel agent's final 10-episode return beside the random
+policy's and the state base's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Literal
+
+from mbac_dssm.agents.mbac import MBACConfig
+from mbac_dssm.agents.presets import mbac_defaults, with_preset
+from mbac_dssm.cli import parse_config
+from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+
+
+@dataclasses.dataclass
+class Config:
+    out: str = "runs/curriculum"
+    """folder of the two stages (state/, pixels/) and of the summary"""
+    seed: int = 0
+    """seed of both stages"""
+    preset: Literal["auto", "cpu", "full"] = "auto"
+    """preset of both stages (auto: full on a GPU, cpu otherwise)"""
+    method: Literal["pt", "bu"] = "bu"
+    """how the pixel agent uses the state base's world model"""
+    agent_from_base: bool = False
+    """also start the pixel agent's actor and critic from the state agent's"""
+    state_env_steps: int = 100_000
+    """env steps of the state base"""
+    state_minutes: float = 20.0
+    """wall-time limit of the state base (0: none)"""
+    pixel_env_steps: int = 100_000
+    """env steps of the pixel agent"""
+    pixel_minutes: float = 20.0
+    """wall-time limit of the pixel agent (0: none)"""
+    threads: int | None = None
+    """CPU threads for torch (default: torch's choice, the machine's cores)"""
+    progress: bool = True
+    """show tqdm progress bars"""
+
+
+def stage(folder: Path, **values) -> dict:
+    """Run (or reuse, or resume) one MBAC run in ``folder``; its summary."""
+    if (folder / "summary.json").is_file():
+        return json.loads((folder / "summary.json").read_text())
+    if (folder / "checkpoint.pt").is_file():
+        return mbac.main(mbac.Resume(str(folder), progress=values["progress"]))
+    return mbac.main(with_preset(MBACConfig, mbac_defaults, out=str(folder), **values))
+
+
+def main(cfg: Config) -> dict:
+    out = Path(cfg.out)
+    common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress)
+    # 1. the base task: raw-state pendulum
+    state = stage(out / "state", env="pendulum-state", env_steps=cfg.state_env_steps,
+                  minutes=cfg.state_minutes, **common)
+    base = str(out / "state" / "checkpoint.pt")
+    # 2. the target task: pixel pendulum, ψ (and the constraint) from the base
+    pixels = stage(out / "pixels", env="pendulum-pixels", method=cfg.method, init_from=base,
+                   agent_from=base if cfg.agent_from_base else None,
+                   env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes, **common)
+    summary = {
+        "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
+        "random_return": pixels["random_return"], "state_base_return": state["eval_return"],
+        "method": cfg.method, "seed": cfg.seed, "pixel_env_steps": pixels["env_steps"],
+        "state_env_steps": state["env_steps"],
+        "wall_s": round(state["wall_s"] + pixels["wall_s"], 1),
+        "state": state, "pixels": pixels,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def cli(argv=None) -> dict:
+    summary = main(parse_config(Config, argv, description=__doc__))
+    print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
+                     indent=2))
+    return summary
+
+
+if __name__ == "__main__":
+    cli()
