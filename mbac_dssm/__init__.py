@@ -10,17 +10,33 @@ Sub-packages, in the order data flows through them:
 * :mod:`mbac_dssm.evaluation` -- MSE-30, linear probes, plots and videos.
 """
 import os
+import sys
 
-# Headless MuJoCo rendering: EGL works on CPU-only machines (Mesa) and on GPUs. Set before any
-# MuJoCo import so that the backend is chosen once; a user's own MUJOCO_GL always wins.
-os.environ.setdefault("MUJOCO_GL", "egl")
+
+def _headless_gl_backend(platform: str, environ) -> str | None:
+    """The MuJoCo GL backend to set: ``"egl"`` on Linux without a display, else None.
+
+    None leaves MuJoCo's own choice (GLFW with a display, CGL on macOS, WGL on Windows). A
+    ``MUJOCO_GL`` the user set always wins, so the answer is then None too.
+    """
+    if "MUJOCO_GL" in environ or not platform.startswith("linux"):
+        return None
+    if environ.get("DISPLAY") or environ.get("WAYLAND_DISPLAY"):
+        return None
+    return "egl"  # works on CPU-only machines (Mesa) and on NVIDIA GPUs
+
+
+# Set before any MuJoCo import: MuJoCo chooses its backend once, when it is first imported.
+_backend = _headless_gl_backend(sys.platform, os.environ)
+if _backend is not None:
+    os.environ["MUJOCO_GL"] = _backend
 
 try:  # MuJoCo picks its GL backend at import (and TorchRL imports MuJoCo): fail early, clearly.
     import mujoco  # noqa: F401
 except Exception as _error:  # noqa: BLE001 -- a bad backend raises RuntimeError or AttributeError
     raise ImportError(
-        f"MuJoCo could not load with MUJOCO_GL={os.environ['MUJOCO_GL']!r} ({_error}). Set "
-        f"MUJOCO_GL=egl for headless rendering (Mesa's CPU driver or an NVIDIA GPU), or "
-        f"MUJOCO_GL=glfw with a display.") from _error
+        f"MuJoCo could not load with MUJOCO_GL={os.environ.get('MUJOCO_GL', '<unset>')!r} "
+        f"({_error}). Set MUJOCO_GL=egl for headless rendering (Mesa's CPU driver or an NVIDIA "
+        f"GPU), or MUJOCO_GL=glfw with a display.") from _error
 
 __version__ = "0.1.0"

@@ -24,6 +24,7 @@ import contextlib
 import dataclasses
 import inspect
 import json
+import math
 import sys
 import textwrap
 import typing
@@ -125,7 +126,13 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *,
     defaults = {}
     if defaults_for is not None:
         first, _ = build_parser(cls, add_help=False).parse_known_args(argv)
-        defaults = defaults_for(_to_config(cls, first))
+        partial = _to_config(cls, first)
+        if hasattr(partial, "device"):
+            check_device(partial.device)
+        try:
+            defaults = defaults_for(partial)
+        except ValueError as error:  # no preset for this env, ...
+            raise ConfigError(str(error)) from None
     parser = build_parser(cls, description=description, defaults=defaults)
     parser.add_argument("--print-config", action="store_true",
                         help="print the effective config (after the preset) as JSON and exit")
@@ -154,12 +161,76 @@ class ConfigError(ValueError):
     recipes print it as one ``error:`` line (:func:`error_boundary`)."""
 
 
+def flag(name: str) -> str:
+    """The command-line flag of config field ``name``."""
+    return "--" + name.replace("_", "-")
+
+
+def check_fields(cfg, *, non_negative: Sequence[str] = (), positive: Sequence[str] = (),
+                 unit: Sequence[str] = (), open_unit: Sequence[str] = ()) -> None:
+    """The checks every recipe's config shares, before anything is built: every integer field
+    (and every entry of an integer tuple, e.g. widths) is at least 1, or at least 0 when in
+    ``non_negative``; every float is finite, ``> 0`` in ``positive``, ``>= 0`` in
+    ``non_negative``, in ``[0, 1]`` in ``unit``, in ``(0, 1]`` in ``open_unit``.
+
+    Raises:
+        ConfigError: naming the first flag whose value is out of range.
+    """
+    hints = typing.get_type_hints(type(cfg))
+    for f in dataclasses.fields(cfg):
+        value, name = getattr(cfg, f.name), flag(f.name)
+        kind, _ = _parser_type(hints[f.name])
+        values = value if isinstance(value, tuple) else (value,)
+        for v in values:
+            if v is None or isinstance(v, (bool, str)):
+                continue
+            if kind is int:
+                low = 0 if f.name in non_negative else 1
+                if v < low:
+                    raise ConfigError(f"{name} must be at least {low}, got {v}")
+            elif kind is float:
+                if not math.isfinite(v):
+                    raise ConfigError(f"{name} must be a finite number, got {v}")
+                if f.name in positive and not v > 0:
+                    raise ConfigError(f"{name} must be positive, got {v}")
+                if f.name in non_negative and v < 0:
+                    raise ConfigError(f"{name} must be at least 0, got {v}")
+                if f.name in unit and not 0 <= v <= 1:
+                    raise ConfigError(f"{name} must lie in [0, 1], got {v}")
+                if f.name in open_unit and not 0 < v <= 1:
+                    raise ConfigError(f"{name} must lie in (0, 1], got {v}")
+        if kind in (int, float) and isinstance(value, tuple) and not value:
+            raise ConfigError(f"{name} needs at least one value")
+
+
+def check_device(device: str) -> None:
+    """Refuse a ``--device`` torch cannot parse or this machine does not have."""
+    if device == "auto":
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"--device {device!r} is not a torch device (cpu, cuda, cuda:1, "
+                          f"auto)") from None
+    if dev.type == "cuda" and (not torch.cuda.is_available() or (
+            dev.index is not None and dev.index >= torch.cuda.device_count())):
+        raise ConfigError(f"--device {device}: no such CUDA device on this machine")
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"--device {device}: only cpu and cuda are supported")
+
+
 @contextlib.contextmanager
-def error_boundary(*expected: type[BaseException]):
+def error_boundary(*expected: type[BaseException], note: Callable[[BaseException], str] | None
+                   = None):
     """Turn the package's own errors (``ConfigError`` and ``expected``) into argparse's one-line
-    ``error: ...`` and exit code 2; any other exception keeps its traceback."""
+    ``error: ...`` and exit code 2, with ``note(error)`` appended when given (e.g. the last good
+    checkpoint); any other exception keeps its traceback."""
     try:
         yield
     except (ConfigError, *expected) as error:
-        print(f"error: {error}", file=sys.stderr)
+        extra = note(error) if note is not None else ""
+        message = " ".join(f"{error} {extra}".split())
+        print(f"error: {message}", file=sys.stderr)
         raise SystemExit(2) from None

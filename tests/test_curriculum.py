@@ -4,7 +4,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from mbac_dssm.agents.transfer import negative_elbo
+from mbac_dssm.objectives import negative_elbo
 from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.objectives import (BayesianUpdateLoss, diagonal_fisher, initial_lr_scales,
                                   set_phase_lr, world_model_param_groups)

@@ -2,6 +2,7 @@
 import os
 import subprocess
 import sys
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -9,10 +10,12 @@ import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
 from torchrl.collectors import Collector
-from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs import GymEnv, ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
+import mbac_dssm
 from mbac_dssm.envs import ENV_NAMES, GYM_IDS, get_task, make_env
+from mbac_dssm.envs.gym_env import PartialObservationDMCGymEnv
 from mbac_dssm.envs.policies import UniformRandomPolicy
 
 
@@ -185,10 +188,90 @@ def test_envs_work_in_serial_and_parallel_envs_and_a_collector():
 
 
 @pytest.mark.parametrize("name", ENV_NAMES)
-def test_gymnasium_registration_passes_the_env_checker(name):
-    env = gym.make(GYM_IDS[name], disable_env_checker=True)
-    check_env(env.unwrapped, skip_render_check=True)
+def test_gymnasium_registration_passes_the_env_checker_with_rgb_array_frames(name):
+    env = gym.make(GYM_IDS[name], render_mode="rgb_array", disable_env_checker=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)  # also remakes the env with every declared render mode
+    assert not [str(w.message) for w in caught if "render" in str(w.message).lower()]
+    assert env.unwrapped.metadata["render_fps"] > 0
     obs, info = env.reset(seed=0)
     obs2, reward, terminated, truncated, info2 = env.step(env.action_space.sample())
     assert "physics_state" in info2 and not terminated
+    frame = env.render()
+    assert frame.shape == (32, 32, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    if get_task(name).pixels:  # a pixel task renders exactly what it observes
+        np.testing.assert_array_equal(frame, obs2["pixels"].transpose(1, 2, 0))
     env.close()
+
+
+def test_gymnasium_render_fps_is_one_frame_per_decision():
+    pendulum = gym.make(GYM_IDS["pendulum-state"], disable_env_checker=True)
+    cartpole = gym.make(GYM_IDS["cartpole-state"], action_repeat=2, disable_env_checker=True)
+    assert pendulum.unwrapped.metadata["render_fps"] == pytest.approx(1 / (0.02 * 4))
+    assert cartpole.unwrapped.metadata["render_fps"] == pytest.approx(1 / (0.01 * 2))
+
+
+def test_unknown_gymnasium_keyword_is_a_type_error_naming_it():
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'"):
+        gym.make(GYM_IDS["pendulum-state"], frameskip=4)
+    with pytest.raises(ValueError, match="render_mode"):
+        PartialObservationDMCGymEnv("pendulum-state", render_mode="human")
+
+
+@pytest.mark.parametrize("name", ENV_NAMES)
+def test_torchrl_gym_env_builds_and_steps_every_registered_task(name):
+    env = GymEnv(GYM_IDS[name])
+    check_env_specs(env, seed=0)
+    td = env.rollout(3)
+    key = "pixels" if get_task(name).pixels else "observation"
+    assert td["next", key].shape[0] == 3 and td["next", "reward"].shape == (3, 1)
+    env.close()
+
+
+def test_pixels_are_rendered_once_per_decision_under_action_repeat():
+    env = make_env("pendulum-pixels", action_repeat=4, seed=0)
+    renders, physics_steps = [], []
+    render, step = env.sim.renderer.render, env.sim.physics.step
+    env.sim.renderer.render = lambda data: renders.append(1) or render(data)
+    env.sim.physics.step = lambda *a: physics_steps.append(1) or step(*a)
+    env.rollout(5, policy=UniformRandomPolicy(env.action_spec, seed=0))
+    assert len(physics_steps) == 20 and len(renders) == 1 + 5  # the reset's frame, then one each
+    env.close()
+
+
+def test_fast_renderer_leaves_the_models_offscreen_size_to_other_renderers():
+    env = make_env("pendulum-pixels", seed=0)
+    env.reset()
+    offscreen = env.sim.physics.model.vis.global_
+    assert (offscreen.offwidth, offscreen.offheight) == (640, 480)  # DMC's, for physics.render
+    env.close()
+
+
+@pytest.mark.parametrize("platform, environ, backend", [
+    ("linux", {}, "egl"),
+    ("linux", {"DISPLAY": ":0"}, None),
+    ("linux", {"WAYLAND_DISPLAY": "wayland-0"}, None),
+    ("linux", {"MUJOCO_GL": "osmesa"}, None),
+    ("darwin", {}, None),
+    ("win32", {}, None),
+])
+def test_gl_backend_is_egl_only_on_headless_linux_without_a_user_choice(platform, environ,
+                                                                        backend):
+    assert mbac_dssm._headless_gl_backend(platform, environ) == backend
+
+
+def _mujoco_gl_after_import(**environ):
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM", "DISPLAY", "WAYLAND_DISPLAY")}
+    proc = subprocess.run(
+        [sys.executable, "-c", "import os, mbac_dssm; print(os.environ.get('MUJOCO_GL'))"],
+        env={**env, **environ}, capture_output=True, text=True, check=True)
+    return proc.stdout.strip()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the headless case is Linux's")
+def test_import_sets_egl_on_headless_linux_and_leaves_a_display_or_user_choice_alone():
+    assert _mujoco_gl_after_import() == "egl"
+    assert _mujoco_gl_after_import(DISPLAY=":99") == "None"  # MuJoCo's default (GLFW) then
+    assert _mujoco_gl_after_import(MUJOCO_GL="egl", DISPLAY=":99") == "egl"

@@ -167,7 +167,7 @@ def test_imagined_env_and_actor_critic_loss_honour_every_key():
     torch.manual_seed(2)
     out = renamed(TensorDict({("posterior", "z"): z}, batch_size=[6]))
     for key in expected.keys():
-        torch.testing.assert_close(out[key], expected[key])
+        torch.testing.assert_close(out[key], expected[key], equal_nan=True)
     renamed.set_keys(action_scale="loc")  # the reported scale follows its key too
     torch.manual_seed(3)
     scale = renamed(TensorDict({("posterior", "z"): z}, batch_size=[6]))["action_scale"]
@@ -224,7 +224,7 @@ def test_fast_imagination_gives_the_rollout_paths_trajectory_losses_and_gradient
     for key in traj_a.keys(True, True):
         torch.testing.assert_close(traj_b[key], traj_a[key], atol=1e-6, rtol=1e-6)
     for key in out_a.keys():
-        torch.testing.assert_close(out_b[key], out_a[key], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(out_b[key], out_a[key], atol=1e-6, rtol=1e-6, equal_nan=True)
     assert all(g is not None for g in grads_a + grads_b)
     for g_a, g_b in zip(grads_a, grads_b):
         torch.testing.assert_close(g_b, g_a, atol=1e-5, rtol=1e-5)

@@ -147,11 +147,10 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
         "updates"]
     assert after["counters"]["episodes"] > before["counters"]["episodes"]
     assert summary["random_return"] >= 0 and "eval_return" in summary
-    from mbac_dssm.data import make_replay_buffer
-    replay = make_replay_buffer(out / "replay", 150_000, 8)
-    replay.loads(out / "replay")
+    from mbac_dssm.data import read_memmap_tree
+    replay = read_memmap_tree(out / after["replay"]["folder"], after["replay"]["len"])
     assert len(replay) == after["counters"]["decisions"]
-    eps = replay.storage[: len(replay)]["episode"]
+    eps = replay["episode"]
     assert torch.equal(eps.unique(), torch.arange(after["counters"]["episodes"]))
     for name in ("rewards.png", "rollout.gif", "eval.json", "world_model_curves.png"):
         assert (out / name).stat().st_size > 0

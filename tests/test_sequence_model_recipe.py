@@ -143,3 +143,31 @@ def test_compare_transfer_runs_three_methods_on_one_dataset_and_reports(base_run
     assert summary["methods"]["scratch"]["updates_to_scratch_final_mse30"][0] is not None
     assert (tmp_path / "cmp" / "curves.png").stat().st_size > 10_000
     assert "| bu |" in (tmp_path / "cmp" / "compare.md").read_text()
+
+
+def test_a_killed_run_resumes_to_the_same_weights_and_a_used_out_is_refused(tiny_state_data,
+                                                                             tmp_path,
+                                                                             monkeypatch):
+    values = dict(env="pendulum-state", data=str(tiny_state_data), updates=10, d_z=3, **SMALL)
+    whole = seq.main(config(out=str(tmp_path / "whole"), **values))
+    real_save, saves = seq.save_checkpoint, []
+
+    def save_then_die_at_the_second(payload, path):  # the checkpoint at update 5 survives
+        if saves:
+            raise KeyboardInterrupt
+        saves.append(real_save(payload, path))
+
+    monkeypatch.setattr(seq, "save_checkpoint", save_then_die_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        seq.main(config(out=str(tmp_path / "cut"), **values))
+    monkeypatch.undo()
+    assert load_checkpoint(tmp_path / "cut" / "checkpoint.pt")["updates"] == 5
+    with pytest.raises(ConfigError, match="already holds a run"):  # the same command again
+        seq.main(config(out=str(tmp_path / "cut"), **values))
+    resumed = seq.main(seq.Resume(str(tmp_path / "cut"), progress=False))
+    a = load_checkpoint(tmp_path / "whole" / "checkpoint.pt")
+    b = load_checkpoint(tmp_path / "cut" / "checkpoint.pt")
+    assert resumed["updates"] == whole["updates"] == 10
+    assert all(torch.equal(a["world_model"][n], b["world_model"][n]) for n in a["world_model"])
+    assert [r["update"] for r in b["history"]] == [r["update"] for r in a["history"]]
+    assert torch.equal(a["trainer"]["rewo"]["rec.ma"], b["trainer"]["rewo"]["rec.ma"])

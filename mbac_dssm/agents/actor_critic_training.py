@@ -47,7 +47,7 @@ class ActorCriticTrainer:
             raise NonFiniteLossError(
                 f"actor-critic loss is {float(total)} at actor-critic update {self.updates} "
                 f"(loss_actor {float(out['loss_actor'])}, loss_value {float(out['loss_value'])}); "
-                f"lower --lr-actor / --lr-critic. The last checkpoint is untouched.")
+                f"lower --lr-actor / --lr-critic.")
         self.actor_opt.zero_grad(set_to_none=True)
         self.critic_opt.zero_grad(set_to_none=True)
         total.backward()
@@ -59,7 +59,7 @@ class ActorCriticTrainer:
             if not torch.isfinite(norm):
                 raise NonFiniteLossError(
                     f"the {name}'s gradient is not finite at actor-critic update {self.updates}; "
-                    f"lower --lr-{name}. The last checkpoint is untouched.")
+                    f"lower --lr-{name}.")
             norms[f"grad_norm_{name}"] = float(norm)
         self.actor_opt.step()
         self.critic_opt.step()

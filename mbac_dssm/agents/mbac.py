@@ -10,7 +10,7 @@ policy). Its methods are the lines of Algorithm 1; a recipe strings them togethe
     while agent.updates < cfg.warmup_updates:       # world-model warm-up
         agent.update(train_agent=False)
     for trajectory in agent.collector():            # lines 4-5: act in the real env
-        for _ in range(cfg.collect_every):          # lines 6-11: learn
+        while agent.cycle_updates < cfg.collect_every:  # lines 6-11: learn
             agent.update(train_agent=True)
         agent.add_trajectory(trajectory)
 
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import Literal
@@ -32,7 +33,10 @@ from torchrl.envs import DeviceCastTransform, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
-from mbac_dssm.agents.checkpoint import load_checkpoint, save_checkpoint
+from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_rng_state,
+                                         load_checkpoint, numpy_rng_state, require_keys,
+                                         save_checkpoint, set_global_rng_state,
+                                         set_numpy_rng_state)
 from mbac_dssm.agents.imagined_env import LatentImaginationEnv
 from mbac_dssm.agents.online_filter import acting_env, acting_policy
 from mbac_dssm.agents.presets import resolve_machine
@@ -40,7 +44,8 @@ from mbac_dssm.agents.world_model_training import (WorldModelTrainingConfig,
                                                    build_world_model_training,
                                                    transfer_payload_of)
 from mbac_dssm.cli import ConfigError, config_from_dict
-from mbac_dssm.data import episode_to_steps, make_replay_buffer, obs_key_for, replay_loader
+from mbac_dssm.data import (DataError, dump_replay, episode_to_steps, load_replay,
+                            make_replay_buffer, obs_key_for, replay_loader)
 from mbac_dssm.envs import get_task, make_env, standard_episode_steps
 from mbac_dssm.envs.policies import UniformRandomPolicy
 from mbac_dssm.evaluation.rollouts import evaluate_policy
@@ -141,6 +146,36 @@ class MBACConfig(WorldModelTrainingConfig):
         if self.out is None:
             self.out = f"runs/mbac-{self.env}-{self.method}-s{self.seed}"
 
+    def ranges(self) -> dict[str, tuple[str, ...]]:
+        r = super().ranges()
+        return dict(non_negative=(*r["non_negative"], "minutes", "ac_grad_clip", "entropy_coef",
+                                  "expl_noise", "warmup_updates", "imagine_starts"),
+                    positive=(*r["positive"], "lr_actor", "lr_critic"),
+                    unit=(*r["unit"], "lmbda"),
+                    open_unit=(*r["open_unit"], "gamma", "target_tau"))
+
+    def validate(self) -> None:
+        """The world model's checks (:meth:`WorldModelTrainingConfig.validate`) with the loop's
+        ranges, then sizes that fit together (windows inside a trajectory, the warm-up inside
+        the replay).
+
+        Raises:
+            ConfigError: naming the flag, e.g. ``--collect-every must be at least 1, got 0``.
+        """
+        super().validate()
+        if not self.env.startswith("pendulum"):
+            raise ConfigError(f"--env must be a pendulum task, got {self.env!r}")
+        if self.seq_len > self.traj_len:
+            raise ConfigError(f"--seq-len {self.seq_len} is longer than a trajectory (--traj-len "
+                              f"{self.traj_len}): no window would fit inside one")
+        warmup = -(-self.init_steps // self.traj_len) * self.traj_len
+        if self.buffer_size < warmup:
+            raise ConfigError(f"--buffer-size {self.buffer_size} is smaller than the warm-up "
+                              f"data (--init-steps {self.init_steps} in trajectories of "
+                              f"{self.traj_len}: {warmup} decisions)")
+        if self.agent_from and not Path(self.agent_from).is_file():
+            raise ConfigError(f"--agent-from {self.agent_from}: no such checkpoint")
+
 
 class LatentAgent(nn.Module):
     """Reward model, actor and critic over the latent state (Table B.3 sizes by default); the
@@ -217,9 +252,10 @@ class MBACAgent:
         self.eval_env = acting_env(self._on_model_device(
             self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)
         self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
-        self.replay = make_replay_buffer(self.out / "replay", cfg.buffer_size, cfg.seq_len)
+        self.replay = make_replay_buffer(self._scratch(), cfg.buffer_size, cfg.seq_len)
         self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
-        self.counters = {"updates": 0, "decisions": 0, "episodes": 0, "wall_s": 0.0}
+        self.counters = {"updates": 0, "decisions": 0, "episodes": 0, "wall_s": 0.0,
+                         "collected_at": 0}
         self.evals: list[dict] = []
         self.history: list[dict] = []
 
@@ -273,11 +309,14 @@ class MBACAgent:
         exploring policy per iteration (lines 4-5), from DMC's start state."""
         from torchrl.collectors import Collector
 
-        return Collector(self.acting_env, self.explore_policy,
-                         frames_per_batch=self.cfg.traj_len, total_frames=-1,
-                         reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
-                         env_device=self.acting_env.device, policy_device=self.cfg.device,
-                         storing_device="cpu")
+        rng = self.rng_state()  # building it draws nothing: a resumed run continues the same
+        collector = Collector(self.acting_env, self.explore_policy,
+                              frames_per_batch=self.cfg.traj_len, total_frames=-1,
+                              reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
+                              env_device=self.acting_env.device, policy_device=self.cfg.device,
+                              storing_device="cpu")
+        self.set_rng_state(rng)
+        return collector
 
     def add_trajectory(self, rollout: TensorDictBase) -> None:
         """Store one collected trajectory in the replay buffer."""
@@ -285,6 +324,13 @@ class MBACAgent:
         self.replay.extend(steps)
         self.counters["episodes"] += 1
         self.counters["decisions"] += rollout.shape[0]
+        self.counters["collected_at"] = self.updates
+
+    @property
+    def cycle_updates(self) -> int:
+        """Updates of the current collect cycle: since the last collected trajectory or the end
+        of the world-model warm-up (a resumed run finishes its cycle, adding none)."""
+        return max(0, self.updates - max(self.counters["collected_at"], self.cfg.warmup_updates))
 
     def imagination_starts(self, batch: TensorDictBase) -> TensorDictBase:
         """The posterior latents of a trained-on batch (flattened), ``imagine_starts`` of them."""
@@ -332,8 +378,37 @@ class MBACAgent:
                                    self.cfg.fisher_batches)
 
     # -- checkpoints ---------------------------------------------------------------------------
+    def _scratch(self) -> Path:
+        """The live replay's memmaps: scratch space, emptied at start (a checkpoint keeps a
+        snapshot of them)."""
+        scratch = self.out / ".replay-live"
+        shutil.rmtree(scratch, ignore_errors=True)
+        return scratch
+
+    def _sims(self) -> dict:
+        """The simulators of the collection, warm-up and evaluation envs (their RNGs)."""
+        def sim(env):
+            while not hasattr(env, "sim"):
+                env = env.base_env
+            return env.sim
+        return {"env": sim(self.env), "warmup_env": sim(self.warmup_env),
+                "eval_env": sim(self.eval_env)}
+
+    def rng_state(self) -> dict:
+        """Every random generator a run draws from: torch's, NumPy's and Python's, the envs'
+        start-state RNGs and the random warm-up policy's generator."""
+        return {**global_rng_state(),
+                "envs": {k: numpy_rng_state(s.task.random) for k, s in self._sims().items()},
+                "random_policy": self.random_policy.generator.get_state()}
+
+    def set_rng_state(self, state: dict) -> None:
+        set_global_rng_state(state)
+        for k, sim in self._sims().items():
+            set_numpy_rng_state(sim.task.random, state["envs"][k])
+        self.random_policy.generator.set_state(state["random_policy"])
+
     def state_dict(self) -> dict:
-        """Everything but the replay's contents (dumped beside it by :meth:`save`)."""
+        """Everything but the replay's contents (a snapshot beside it, see :meth:`save`)."""
         return {"world_model": self.world_model.state_dict(),
                 "world_model_config": self.world_model.config.as_dict(),
                 "agent": self.agent.state_dict(), "ac_trainer": self.ac_trainer.state_dict(),
@@ -341,7 +416,7 @@ class MBACAgent:
                 "counters": dict(self.counters), "evals": self.evals, "history": self.history,
                 "config": dataclasses.asdict(self.cfg), "env": self.cfg.env,
                 "obs_key": self.obs_key, "replay_len": len(self.replay),
-                "torch_rng": torch.get_rng_state()}
+                "rng": self.rng_state()}
 
     def load_state_dict(self, state: dict) -> None:
         self.world_model.load_state_dict(state["world_model"])
@@ -350,28 +425,61 @@ class MBACAgent:
         self.model_trainer.load_state_dict(state["model_trainer"])
         self.counters.update(state["counters"])
         self.evals, self.history = list(state["evals"]), list(state["history"])
-        torch.set_rng_state(state["torch_rng"])
+        self.set_rng_state(state["rng"])
 
-    def save(self, extra: dict | None = None) -> None:
-        """Replay, then the checkpoint (atomic), then ``config.json``."""
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.replay.dumps(self.out / "replay")
-        save_checkpoint({**self.state_dict(), **(extra or {})}, self.out / "checkpoint.pt")
+    def save(self, extra: dict | None = None) -> Path:
+        """Commit the replay and the checkpoint together: a replay snapshot in a new folder,
+        then the checkpoint naming it and its content marker (one atomic rename: the switch),
+        then the older snapshots and stale temporary files go. A kill at any point leaves the
+        previous checkpoint with its own replay.
+
+        Raises:
+            NonFiniteCheckpointError: a NaN or infinite weight (nothing is written).
+        """
+        payload = {**self.state_dict(), **(extra or {})}
+        check_finite(payload, self.out / "checkpoint.pt", when=f"update {self.updates}")
+        name = f"replay-{self.counters['decisions']}"
+        payload["replay"] = {"folder": name, **dump_replay(self.replay, self.out / name)}
+        save_checkpoint(payload, self.out / "checkpoint.pt")
         (self.out / "config.json").write_text(json.dumps(dataclasses.asdict(self.cfg), indent=2))
+        self._clean(keep=name)
+        return self.out / "checkpoint.pt"
+
+    def _clean(self, keep: str) -> None:
+        """Remove replay snapshots other than ``keep`` and temporary files of killed saves."""
+        for path in [*self.out.glob("replay-*"), *self.out.glob(".replay-*.tmp-*"),
+                     *self.out.glob(".checkpoint.pt.tmp-*"), self.out / "replay"]:
+            if path.name != keep and path.exists():
+                shutil.rmtree(path) if path.is_dir() else path.unlink()
 
     @classmethod
     def resume(cls, folder: str | Path, **overrides) -> "MBACAgent":
         """The run in ``folder`` as of its last checkpoint, built from its saved config (with
-        ``overrides``, e.g. ``env_steps`` and ``minutes`` to extend it)."""
-        ckpt = load_checkpoint(Path(folder) / "checkpoint.pt")
+        ``overrides``, e.g. ``env_steps`` and ``minutes`` to extend it), its replay cut back to
+        the checkpoint's snapshot and every RNG where it was.
+
+        Raises:
+            CheckpointError: no readable MBAC checkpoint in ``folder``, or no replay snapshot
+                that belongs to it.
+        """
+        folder = Path(folder)
+        path = folder / "checkpoint.pt"
+        ckpt = require_keys(load_checkpoint(path), path, "config", "counters", "rng", "replay")
         saved = {**ckpt["config"], **overrides, "out": str(folder)}
-        agent = cls(config_from_dict(MBACConfig, saved))
+        try:
+            cfg = config_from_dict(MBACConfig, saved)
+        except (TypeError, ValueError) as error:
+            raise CheckpointError(f"{path}: {error}") from None
+        cfg.validate()
+        agent = cls(cfg)
         agent.load_state_dict(ckpt)
-        agent.replay.loads(Path(folder) / "replay")
-        if len(agent.replay) != ckpt["replay_len"]:
-            raise ConfigError(f"{folder}/replay holds {len(agent.replay)} steps, the checkpoint "
-                             f"{ckpt['replay_len']}: the replay does not belong to this "
-                             f"checkpoint")
+        replay = ckpt["replay"]
+        try:
+            load_replay(agent.replay, folder / replay["folder"],
+                        {k: v for k, v in replay.items() if k != "folder"})
+        except DataError as error:
+            raise CheckpointError(f"cannot resume {folder}: {error}") from None
+        agent._clean(keep=replay["folder"])
         return agent
 
 

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 import torch
 from tensordict import TensorDictBase
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
-from mbac_dssm.cli import ConfigError
+from mbac_dssm.cli import ConfigError, check_device, check_fields
 from mbac_dssm.agents.transfer import check_transferable, load_psi, transfer_payload
 from mbac_dssm.modules.world_model import MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.objectives.constraints import REWO
@@ -114,6 +115,32 @@ class WorldModelTrainingConfig:
     """TorchRL logger"""
     progress: bool = True
     """show tqdm progress bars"""
+
+    def ranges(self) -> dict[str, tuple[str, ...]]:
+        """The fields that may be 0 (``non_negative``), must be above 0 (``positive``), or lie
+        in [0, 1] (``unit``) or (0, 1] (``open_unit``); every other integer is at least 1 and
+        every float finite (:func:`~mbac_dssm.cli.check_fields`)."""
+        return dict(non_negative=("seed", "grad_clip", "gamma_bu", "nu_bu", "nu_rec",
+                                  "lambda_bu_init", "zeta_bu"),
+                    positive=("obs_scale", "lr_model", "tau1", "tau2", "lambda_rec_init",
+                              "psi_lr_scale"),
+                    unit=(), open_unit=("ma_rate",))
+
+    def validate(self) -> None:
+        """Refuse values that cannot run, naming the flag, before anything is built.
+
+        Raises:
+            ConfigError: e.g. ``--seq-len must be at least 1, got 0``.
+        """
+        check_fields(self, **self.ranges())
+        check_device(self.device)
+        if self.k_init > self.seq_len:
+            raise ConfigError(f"--k-init {self.k_init} is longer than the windows (--seq-len "
+                              f"{self.seq_len}): the initial network reads the first k steps")
+        if self.method != "scratch" and not self.init_from:
+            raise ConfigError(f"--method {self.method} needs --init-from a base checkpoint")
+        if self.init_from and not Path(self.init_from).is_file():
+            raise ConfigError(f"--init-from {self.init_from}: no such checkpoint")
 
     def world_model_config(self, obs_shape: tuple[int, ...], action_dim: int
                            ) -> WorldModelConfig:
@@ -244,8 +271,7 @@ class WorldModelTrainer:
             terms = {k: float(v) for k, v in out.items() if v.numel() == 1}
             raise NonFiniteLossError(
                 f"world-model loss is {float(total)} at REWO update {int(self.loss.rewo.updates)} "
-                f"({terms}); lower the learning rate, raise --grad-clip's strictness or check the "
-                f"data for NaNs. The last checkpoint is untouched.")
+                f"({terms}); lower --lr-model, lower --grad-clip or check the data for NaNs.")
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         params = [p for g in self.optimizer.param_groups for p in g["params"]]

@@ -8,9 +8,10 @@ torch.Size([8, 20])
 from mbac_dssm.data.collect import collect_dataset, episode_to_steps
 from mbac_dssm.data.dataset import (SequenceDataset, SequenceLoader, TRAJ_KEY, obs_key_for,
                                     open_buffer)
-from mbac_dssm.data.replay import make_replay_buffer, replay_loader
+from mbac_dssm.data.memmap import DataError, read_memmap_tree
+from mbac_dssm.data.replay import dump_replay, load_replay, make_replay_buffer, replay_loader
 from mbac_dssm.data.show import show_dataset
 
 __all__ = ["collect_dataset", "episode_to_steps", "SequenceDataset", "SequenceLoader",
            "TRAJ_KEY", "obs_key_for", "open_buffer", "show_dataset", "make_replay_buffer",
-           "replay_loader"]
+           "replay_loader", "dump_replay", "load_replay", "DataError", "read_memmap_tree"]

@@ -78,7 +78,7 @@ def collect_dataset(env_name: str, episodes: int, steps: int, out: str | Path, *
             buffer.extend(episode_to_steps(rollout, obs_key, episode))
             episode += 1
             bar.update()
-        buffer.dumps(staging / split)
+        buffer.storage.dumps(staging / split / "storage")  # JSON + memmaps, no pickle
     bar.close()
     env.close()
 

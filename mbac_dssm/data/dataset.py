@@ -15,13 +15,14 @@ of flat steps in episode order. Every step stores:
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyMemmapStorage, ReplayBuffer, SliceSampler
+from torchrl.data import ReplayBuffer, SliceSampler, TensorStorage
+
+from mbac_dssm.data.memmap import DataError, read_json, read_memmap_tree
 
 META_FILE = "dataset.json"
 SPLITS = ("train", "val")
@@ -33,12 +34,19 @@ def obs_key_for(pixels: bool) -> str:
     return "pixels" if pixels else "observation"
 
 
-def open_buffer(split_dir: Path, max_size: int, sampler=None) -> ReplayBuffer:
-    """A TorchRL replay buffer over the memory-mapped storage dumped in ``split_dir``."""
-    storage = LazyMemmapStorage(max_size, scratch_dir=split_dir / "storage", existsok=True)
-    buffer = ReplayBuffer(storage=storage, sampler=sampler)
-    buffer.loads(split_dir)
-    return buffer
+def open_buffer(split_dir: Path, size: int, sampler=None) -> ReplayBuffer:
+    """A TorchRL replay buffer over the storage dumped in ``split_dir``, which must hold ``size``
+    steps: read from its JSON metadata and read-only memmaps, every file's size checked first
+    (nothing is unpickled; TorchRL's ``prefetch.pkl`` beside it is never opened).
+
+    Raises:
+        DataError: a missing, truncated or mismatched file, named.
+    """
+    stored = read_json(split_dir / "storage" / "storage_metadata.json").get("len")
+    if stored != size:
+        raise DataError(f"{split_dir} holds {stored} steps, its dataset.json says {size}")
+    storage = TensorStorage(read_memmap_tree(split_dir / "storage", size))
+    return ReplayBuffer(storage=storage, sampler=sampler)
 
 
 class SequenceLoader:
@@ -81,7 +89,11 @@ class SequenceDataset:
         if not meta_file.is_file():
             raise FileNotFoundError(f"{self.path} is not a dataset folder (no {META_FILE}); "
                                     f"collect one with `python -m mbac_dssm.data collect`")
-        self.meta: dict[str, Any] = json.loads(meta_file.read_text())
+        self.meta: dict[str, Any] = read_json(meta_file)
+        try:
+            self.num_episodes("train"), self.num_episodes("val"), self.steps, self.obs_key
+        except (KeyError, TypeError, ValueError) as error:
+            raise DataError(f"{meta_file} lacks what a dataset records ({error!r})") from None
 
     # -- what the dataset is -----------------------------------------------------------------
     @property

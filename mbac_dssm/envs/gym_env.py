@@ -30,7 +30,14 @@ class PartialObservationDMCGymEnv(gym.Env):
 
     Observations are a dict with ``"observation"`` (state tasks, float32) or ``"pixels"`` (pixel
     tasks, uint8 ``[3, H, W]``); ``info["physics_state"]`` holds the hidden state. Truncates
-    after ``max_steps`` decisions. Arguments as :func:`mbac_dssm.envs.make_env`.
+    after ``max_steps`` decisions. Arguments as :func:`mbac_dssm.envs.make_env`, plus
+    ``render_mode``: ``"rgb_array"`` makes :meth:`render` return the current frame, ``[H, W, 3]``
+    uint8 with ``H = W = image_size``, for every task (state tasks draw theirs from the same
+    camera); ``metadata["render_fps"]`` is one frame per decision in simulated time.
+
+    A keyword that is neither an argument nor a variant option raises ``TypeError``, as for
+    any Python callable: TorchRL's ``GymEnv`` relies on it to drop the ``frameskip`` it offers
+    (its own ``frame_skip`` then repeats on top of the task's ``action_repeat``).
     """
 
     metadata = {"render_modes": ["rgb_array"]}
@@ -38,6 +45,14 @@ class PartialObservationDMCGymEnv(gym.Env):
     def __init__(self, name: str, image_size: int = 32, action_repeat: int | None = None,
                  max_steps: int | None = None, render_mode: str | None = None, **variant: Any):
         spec = get_task(name)
+        unknown = sorted(set(variant) - set(spec.variant_defaults))
+        if unknown:
+            raise TypeError(f"{type(self).__name__}.__init__() got an unexpected keyword argument "
+                            f"{unknown[0]!r}; the variant options of {name!r} are "
+                            f"{sorted(spec.variant_defaults)}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode={render_mode!r} is not supported; choose one of "
+                             f"{self.metadata['render_modes']} or None")
         if image_size not in IMAGE_SIZES:
             raise ValueError(f"image_size={image_size!r} is not supported; choose one of "
                              f"{list(IMAGE_SIZES)}")
@@ -47,6 +62,7 @@ class PartialObservationDMCGymEnv(gym.Env):
         self.spec_ = spec
         self.sim = Simulator(spec, image_size=image_size, action_repeat=self.action_repeat,
                              seed=None, options=resolve_variant(spec, variant))
+        self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.sim.decision_seconds}
         if spec.pixels:
             obs_space = {"pixels": spaces.Box(0, 255, (3, image_size, image_size), np.uint8)}
         else:
@@ -80,10 +96,10 @@ class PartialObservationDMCGymEnv(gym.Env):
                 {"physics_state": self.sim.physics_state()})
 
     def render(self):
-        """The current frame, ``[H, W, 3]`` uint8, for ``render_mode="rgb_array"`` pixel tasks."""
-        if self.render_mode != "rgb_array" or self.sim.renderer is None:
+        """The current frame, ``[H, W, 3]`` uint8, under ``render_mode="rgb_array"``; else None."""
+        if self.render_mode != "rgb_array":
             return None
-        return self.sim.pixels().transpose(1, 2, 0)
+        return np.ascontiguousarray(self.sim.pixels().transpose(1, 2, 0))
 
     def close(self):
         self.sim.close()

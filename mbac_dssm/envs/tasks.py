@@ -62,6 +62,11 @@ IMAGE_SIZES: tuple[int, ...] = (32, 64)
 BACKGROUNDS: tuple[str, ...] = ("default", "green")
 STANDARD_EPISODE_ENV_STEPS = 1000
 """a DMC episode: 20 s of pendulum (dt 0.02), 10 s of cart-pole (dt 0.01)"""
+CAMERAS: dict[str, dict[str, Any]] = {
+    "pendulum": {"lookat": (0.0, 0.0, 0.6), "distance": 1.5, "elevation": -25.0},
+    "cartpole": {"lookat": (0.0, 0.0, 1.0), "distance": 4.5, "elevation": -10.0},
+}
+"""the free camera of each domain's frames: the pendulum's swing, the cart-pole's whole rail"""
 
 
 def get_task(name: str) -> TaskSpec:
@@ -101,7 +106,8 @@ class Simulator:
 
     Args:
         spec: the task.
-        image_size: side of the square RGB frame (pixel tasks only).
+        image_size: side of the square RGB frame (the observation of pixel tasks; the frame a
+            state task renders when asked, e.g. by Gymnasium's ``render``).
         action_repeat: physics control steps per agent decision; rewards are summed over them.
         seed: seeds the reset distribution (``None``: fresh entropy).
         options: resolved variant options (:func:`resolve_variant`).
@@ -117,11 +123,11 @@ class Simulator:
         self._dmc = suite.load(spec.domain, "swingup", task_kwargs={"random": seed})
         self.physics = self._dmc.physics
         self.task = self._dmc.task
+        self.image_size = int(image_size)
         self._apply_variant()
         self.renderer = None
-        if spec.pixels:
-            self.renderer = FastRenderer(self.physics.model.ptr, image_size,
-                                         lookat=(0.0, 0.0, 0.6), distance=1.5, elevation=-25.0)
+        if spec.pixels:  # state tasks build theirs at the first frame asked for (Gym's render)
+            self.renderer = self._make_renderer()
 
     # -- variants ----------------------------------------------------------------------------
     def _apply_variant(self) -> None:
@@ -134,11 +140,6 @@ class Simulator:
             bid = model.body(body).id
             model.body_mass[bid] *= scale
             model.body_inertia[bid] *= scale
-        if self.spec.pixels and self.spec.domain == "pendulum":
-            # Draw the pole 3.5 cm thick instead of 2 cm so that it stays at least ~1.5 pixels
-            # wide in a 32x32 frame (without multisampling a thinner one vanishes at some
-            # angles). Visual only: the pole geom has no mass and contacts are disabled.
-            model.geom_size[model.geom("pole").id, 0] = 0.035
         if self.options.get("background", "default") == "green":
             # Recolour the checkered floor, the frame's background: (r, g, b) -> (g, b, r) turns
             # DMC's blue checker into an olive-green one. Textures reach the GPU when the
@@ -175,6 +176,11 @@ class Simulator:
             reward += float(task.get_reward(physics))
         return reward
 
+    @property
+    def decision_seconds(self) -> float:
+        """Simulated time between two agent decisions (the control step times the repeat)."""
+        return float(self._dmc.control_timestep()) * self.action_repeat
+
     def seed(self, seed: int | None) -> None:
         self.task._random = np.random.RandomState(seed)
 
@@ -187,8 +193,19 @@ class Simulator:
         return np.array([qpos[0], np.sin(qpos[1]), np.cos(qpos[1])], dtype=np.float32)
 
     def pixels(self) -> np.ndarray:
-        """The current frame, uint8 ``[3, H, W]``."""
+        """The current frame, uint8 ``[3, H, W]`` (what a pixel task observes)."""
+        if self.renderer is None:
+            self.renderer = self._make_renderer()
         return self.renderer.render(self.physics.data.ptr)
+
+    def _make_renderer(self) -> FastRenderer:
+        model = self.physics.model.ptr
+        if self.spec.domain == "pendulum":
+            # Draw the pole 3.5 cm thick instead of 2 cm so that it stays at least ~1.5 pixels
+            # wide in a 32x32 frame (without multisampling a thinner one vanishes at some
+            # angles). Visual only: the pole geom has no mass and contacts are disabled.
+            model.geom_size[model.geom("pole").id, 0] = 0.035
+        return FastRenderer(model, self.image_size, **CAMERAS[self.spec.domain])
 
     def physics_state(self) -> np.ndarray:
         """All positions (angles wrapped to [-pi, pi)) then all velocities, for evaluation only."""

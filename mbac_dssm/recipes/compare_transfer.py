@@ -71,6 +71,8 @@ def run_all(cfg: Config) -> dict[str, list[dict]]:
             run_dir = out / f"{method}-s{seed}"
             if (run_dir / "summary.json").is_file():  # resumable comparison: keep finished runs
                 summary = json.loads((run_dir / "summary.json").read_text())
+            elif (run_dir / "checkpoint.pt").is_file():  # a killed run continues
+                summary = seq.main(seq.Resume(str(run_dir), progress=cfg.progress))
             else:
                 summary = seq.main(with_preset(
                     seq.Config, sequence_model_defaults, env=cfg.env, data=cfg.data,

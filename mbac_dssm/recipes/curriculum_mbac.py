@@ -25,7 +25,7 @@ from typing import Literal
 
 from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.presets import mbac_defaults, with_preset
-from mbac_dssm.cli import parse_config
+from mbac_dssm.cli import check_fields, error_boundary, parse_config
 from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
 
 
@@ -88,7 +88,11 @@ def main(cfg: Config) -> dict:
 
 
 def cli(argv=None) -> dict:
-    summary = main(parse_config(Config, argv, description=__doc__))
+    """Parse, check both stages' values before either runs (one ``error:`` line), run."""
+    with error_boundary(*mbac.RUN_ERRORS):
+        cfg = parse_config(Config, argv, description=__doc__)
+        check_fields(cfg, non_negative=("seed", "state_minutes", "pixel_minutes"))
+        summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))
     return summary

@@ -10,7 +10,8 @@ and the actor-critic in imagined rollouts (Table B.3's loop)::
     python recipes/pixel_pendulum_mbac.py --env pendulum-state --print-config
 
 The run folder gets ``logs/`` (TorchRL logger), ``checkpoint.pt`` and ``config.json``
-(everything to resume), ``replay/`` (the memory-mapped replay buffer), ``eval.json``,
+(everything to resume), ``replay-<decisions>/`` (the replay snapshot the checkpoint names;
+``.replay-live/`` is scratch), ``eval.json``,
 ``summary.json``, ``rewards.png``, ``world_model_curves.png`` and ``rollout.gif`` (real frames
 beside the model's reconstruction).
 """
@@ -26,14 +27,21 @@ import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend before a
 import torch
 from tqdm.auto import tqdm
 
+from mbac_dssm.agents.checkpoint import (NonFiniteCheckpointError, claim_run_folder,
+                                         last_good_checkpoint)
 from mbac_dssm.agents.mbac import Clock, MBACAgent, MBACConfig, summary_of
 from mbac_dssm.agents.presets import mbac_defaults
 from mbac_dssm.agents.transfer import TransferMismatchError
 from mbac_dssm.agents.world_model_training import NonFiniteLossError
-from mbac_dssm.cli import ConfigError, error_boundary, parse_config
+from mbac_dssm.cli import ConfigError, check_fields, error_boundary, parse_config
+from mbac_dssm.data import DataError
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.rollouts import rollout_video
 
+
+RUN_ERRORS = (TransferMismatchError, NonFiniteLossError, NonFiniteCheckpointError, DataError)
+"""the package's own errors, printed as one ``error:`` line (with the last good checkpoint for
+a non-finite loss); anything else keeps its traceback"""
 
 Config = MBACConfig
 """the recipe's flags: every field of :class:`~mbac_dssm.agents.mbac.MBACConfig`"""
@@ -53,18 +61,22 @@ class Resume:
     progress: bool = True
     """show tqdm progress bars"""
 
+    def validate(self) -> None:
+        """Refuse bad extensions and a folder without a checkpoint before anything is built."""
+        check_fields(self, non_negative=("minutes",))
+        if not (Path(self.resume) / "checkpoint.pt").is_file():
+            raise ConfigError(f"--resume {self.resume}: no checkpoint.pt there to continue")
+
 
 def start(cfg: MBACConfig | Resume) -> MBACAgent:
-    """A fresh run, or the one in ``--resume`` continued from its checkpoint."""
+    """A fresh run, or the one in ``--resume`` continued from its checkpoint; every value is
+    checked first, nothing is built for a config that cannot run."""
+    cfg.validate()
     if isinstance(cfg, Resume):
         extend = {k: getattr(cfg, k) for k in ("env_steps", "minutes")
                   if getattr(cfg, k) is not None}
         return MBACAgent.resume(cfg.resume, progress=cfg.progress, **extend)
-    if not cfg.env.startswith("pendulum"):
-        raise ConfigError(f"--env must be a pendulum task, got {cfg.env!r}")
-    if (Path(cfg.out) / "checkpoint.pt").exists():
-        raise ConfigError(f"{cfg.out} already holds a run; --resume {cfg.out} to continue it, "
-                          f"or choose another --out")
+    claim_run_folder(cfg.out)
     torch.manual_seed(cfg.seed)
     return MBACAgent(cfg)
 
@@ -80,8 +92,9 @@ def main(cfg: MBACConfig | Resume) -> dict:
     clock = Clock(agent.counters["wall_s"])
     progress = Progress(agent, logger, clock)
 
-    # Warm-up data: uniformly random trajectories (Table B.3: 4000 decisions).
+    # Warm-up data: uniformly random trajectories (Table B.3: 4000 decisions), kept at once.
     agent.collect_warmup(on_trajectory=progress.collected)
+    progress.checkpoint()
     # Warm-up phase of the world model (no policy learning yet).
     while agent.updates < cfg.warmup_updates:
         progress.updated(agent.update(train_agent=False))
@@ -91,7 +104,7 @@ def main(cfg: MBACConfig | Resume) -> dict:
     collector = agent.collector()
     trajectories = iter(collector)
     while agent.env_steps < cfg.env_steps and not progress.out_of_time():  # line 12
-        for _ in range(cfg.collect_every):  # lines 6-11: model, policy and critic learning
+        while agent.cycle_updates < cfg.collect_every:  # lines 6-11: model, policy, critic
             progress.updated(agent.update(train_agent=True))
         agent.add_trajectory(next(trajectories))  # lines 4-5: act in the real env, store
         progress.collected()
@@ -112,6 +125,7 @@ class Progress:
                         desc=f"MBAC {cfg.env} {cfg.method}", disable=not cfg.progress)
         self.next_eval = (agent.env_steps // cfg.eval_every + 1) * cfg.eval_every
         self.postfix: dict[str, str] = {}
+        self.saved_at = (agent.updates, agent.env_steps) if agent.counters["episodes"] else None
 
     def out_of_time(self) -> bool:
         minutes = self.agent.cfg.minutes
@@ -130,8 +144,15 @@ class Progress:
                                 phase="init" if logs["initial_phase"] else "main")
             self._show()
         if n % cfg.checkpoint_every == 0:
+            self.checkpoint()
+
+    def checkpoint(self) -> None:
+        """Save the run unless the last checkpoint already holds this state."""
+        agent = self.agent
+        if self.saved_at != (agent.updates, agent.env_steps):
             agent.counters["wall_s"] = self.clock()
             agent.save()
+            self.saved_at = (agent.updates, agent.env_steps)
 
     def collected(self) -> None:
         agent = self.agent
@@ -186,13 +207,23 @@ def finish(agent: MBACAgent, logger, clock: Clock) -> dict:
 
 
 def cli(config_cls: type = Config, argv=None, description: str = __doc__) -> dict:
-    """The recipe's command line: parse (with the env's preset), run, print the summary."""
+    """The recipe's command line: parse (with the env's preset), check, run, print the summary;
+    the package's errors end it with one ``error:`` line and exit code 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if any(a == "--resume" or a.startswith("--resume=") for a in argv):
-        cfg = parse_config(Resume, argv, description=description)
-    else:
-        cfg = parse_config(config_cls, argv, defaults_for=mbac_defaults, description=description)
-    with error_boundary(TransferMismatchError, NonFiniteLossError, FileNotFoundError):
+    run: dict[str, str] = {}
+
+    def note(error: BaseException) -> str:  # a non-finite loss: where to resume from
+        return last_good_checkpoint(run["folder"]) if (
+            isinstance(error, NonFiniteLossError) and run) else ""
+
+    with error_boundary(*RUN_ERRORS, note=note):
+        if any(a == "--resume" or a.startswith("--resume=") for a in argv):
+            cfg = parse_config(Resume, argv, description=description)
+            run["folder"] = cfg.resume
+        else:
+            cfg = parse_config(config_cls, argv, defaults_for=mbac_defaults,
+                               description=description)
+            run["folder"] = cfg.out
         result = main(cfg)
     print(json.dumps(result, indent=2))
     return result

@@ -5,6 +5,7 @@ Algorithm 2 of the thesis, top to bottom::
     python recipes/train_sequence_model.py --env pendulum-state --updates 20000 --out runs/pend
     python recipes/train_sequence_model.py --env cartpole-state --d-z 3 \\
         --init-from runs/pend/checkpoint.pt --method bu --out runs/cart-bu
+    python recipes/train_sequence_model.py --resume runs/pend --updates 40000   # continue
 
 Writes into ``--out``: ``logs/`` (TorchRL logger), ``history.json``, ``checkpoint.pt`` (model,
 optimiser, REWO / curriculum state, config; with ψ* and the Fisher once training ends),
@@ -14,20 +15,25 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
-from mbac_dssm.agents.checkpoint import save_checkpoint
+from mbac_dssm.agents.checkpoint import (CheckpointError, NonFiniteCheckpointError,
+                                         claim_run_folder, global_rng_state,
+                                         last_good_checkpoint, load_checkpoint, require_keys,
+                                         save_checkpoint, set_global_rng_state)
 from mbac_dssm.agents.presets import resolve_machine, sequence_model_defaults
 from mbac_dssm.agents.transfer import TransferMismatchError
 from mbac_dssm.agents.world_model_training import (EnvName, NonFiniteLossError, WorldModelTrainingConfig,
                                                    build_world_model_training,
                                                    transfer_payload_of)
-from mbac_dssm.cli import error_boundary, parse_config
-from mbac_dssm.data import SequenceDataset, collect_dataset
+from mbac_dssm.cli import (ConfigError, check_fields, config_from_dict, error_boundary,
+                           parse_config)
+from mbac_dssm.data import DataError, SequenceDataset, collect_dataset
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.report import heldout_elbo, sequence_model_report
 
@@ -65,31 +71,83 @@ class Config(WorldModelTrainingConfig):
         if self.out is None:
             self.out = f"runs/seq-{self.env}-{self.method}-s{self.seed}"
 
+    def ranges(self) -> dict[str, tuple[str, ...]]:
+        r = super().ranges()
+        return {**r, "non_negative": (*r["non_negative"], "minutes")}
+
+    def validate(self) -> None:
+        super().validate()
+        if self.episodes < 2 or self.steps < 2:
+            raise ConfigError(f"--episodes and --steps must be at least 2, got {self.episodes} "
+                              f"and {self.steps}")
+
+
+@dataclasses.dataclass
+class Resume:
+    """``--resume RUN``: continue a run with the config saved in its checkpoint."""
+
+    resume: str
+    """run folder to continue from its last checkpoint (model, optimiser, REWO and curriculum
+    state, RNG, history)"""
+    updates: int | None = None
+    """extend the run to this many updates (default: the saved value)"""
+    minutes: float | None = None
+    """a new wall-time limit in minutes, counted from the run's start (default: the saved one)"""
+    progress: bool = True
+    """show tqdm progress bars"""
+
+    def validate(self) -> None:
+        check_fields(self, non_negative=("minutes",))
+        if not (Path(self.resume) / "checkpoint.pt").is_file():
+            raise ConfigError(f"--resume {self.resume}: no checkpoint.pt there to continue")
+
+
+def prepare(cfg: Config | Resume) -> tuple[Config, dict | None]:
+    """The checked config of a fresh run (its --out claimed), or of the run in ``--resume``
+    with its checkpoint; nothing is built for a config that cannot run."""
+    cfg.validate()
+    if isinstance(cfg, Resume):
+        path = Path(cfg.resume) / "checkpoint.pt"
+        ckpt = require_keys(load_checkpoint(path), path, "config", "updates", "rng", "history",
+                            "world_model", "trainer")
+        extend = {k: getattr(cfg, k) for k in ("updates", "minutes") if getattr(cfg, k) is not None}
+        try:
+            run = config_from_dict(Config, {**ckpt["config"], **extend, "out": cfg.resume,
+                                            "progress": cfg.progress})
+        except (TypeError, ValueError) as error:
+            raise CheckpointError(f"{path}: {error}") from None
+        run.validate()
+        return run, ckpt
+    cfg = resolve_machine(cfg)
+    if cfg.data is None:
+        cfg = dataclasses.replace(cfg, data=f"data/{cfg.env}-{cfg.preset}")
+    claim_run_folder(cfg.out)
+    return cfg, None
+
 
 def open_or_collect(cfg: Config) -> SequenceDataset:
     path = Path(cfg.data)
     if (path / "dataset.json").is_file():
         ds = SequenceDataset(path)
         if ds.env_name != cfg.env:
-            raise SystemExit(f"error: {path} holds {ds.env_name!r} data, not {cfg.env!r}")
+            raise ConfigError(f"--data {path} holds {ds.env_name!r} data, not {cfg.env!r}")
+        for split in ("train", "val"):  # every memmap's size against the metadata, read-only
+            ds.buffer(split)
         return ds
     return collect_dataset(cfg.env, cfg.episodes, cfg.steps, path, seed=cfg.seed,
                            progress=cfg.progress)
 
 
-def main(cfg: Config) -> dict:
-    cfg = resolve_machine(cfg)
-    if cfg.data is None:
-        cfg = dataclasses.replace(cfg, data=f"data/{cfg.env}-{cfg.preset}")
+def main(cfg: Config | Resume) -> dict:
+    cfg, resumed = prepare(cfg)
     torch.manual_seed(cfg.seed)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     dataset = open_or_collect(cfg)
     if dataset.steps < cfg.k_init + MSE_HORIZON or dataset.steps < cfg.seq_len:
-        raise SystemExit(f"error: {dataset.path} has episodes of {dataset.steps} steps; MSE-30 "
-                         f"needs {cfg.k_init + MSE_HORIZON} and --seq-len {cfg.seq_len}")
+        raise ConfigError(f"{dataset.path} has episodes of {dataset.steps} steps; MSE-30 "
+                          f"needs {cfg.k_init + MSE_HORIZON} and --seq-len {cfg.seq_len}")
     key = dataset.obs_key
     # The model; for pt / bu ψ from the base task (and its ψ*, F for the constraint); lines 1-2
     # of Algorithm 2: the dual variables and the initial phase.
@@ -104,17 +162,24 @@ def main(cfg: Config) -> dict:
     val_loader = dataset.loader("val", cfg.batch_size, cfg.seq_len, cfg.device)
     history: list[dict] = []
 
-    def checkpoint(extra: dict | None = None) -> None:
+    def checkpoint(extra: dict | None = None) -> None:  # finite weights only, atomically
         save_checkpoint({"world_model": world_model.state_dict(),
                          "world_model_config": world_model.config.as_dict(),
                          "trainer": trainer.state_dict(), "config": dataclasses.asdict(cfg),
                          "env": cfg.env, "obs_key": key, "updates": update,
-                         **(extra or {})}, out / "checkpoint.pt")
+                         "history": history, "wall_s": time.perf_counter() - start,
+                         "rng": global_rng_state(), **(extra or {})}, out / "checkpoint.pt")
         (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 
-    start = time.perf_counter()
-    update = 0
-    bar = tqdm(total=cfg.updates, desc=f"{cfg.env} {cfg.method}", disable=not cfg.progress)
+    start, update = time.perf_counter(), 0
+    if resumed is not None:  # where the checkpoint left off: weights, REWO, optimiser, RNG
+        world_model.load_state_dict(resumed["world_model"])
+        trainer.load_state_dict(resumed["trainer"])
+        history, update = list(resumed["history"]), int(resumed["updates"])
+        start -= float(resumed.get("wall_s", 0.0))
+        set_global_rng_state(resumed["rng"])
+    bar = tqdm(total=cfg.updates, initial=update, desc=f"{cfg.env} {cfg.method}",
+               disable=not cfg.progress)
     while update < cfg.updates:  # line 3: repeat
         logs = trainer.step(train_loader.sample())  # lines 4-15
         update += 1
@@ -179,10 +244,28 @@ def validate(world_model, dataset, val_loader, update, start, logger) -> dict:
     return row
 
 
+RUN_ERRORS = (TransferMismatchError, NonFiniteLossError, NonFiniteCheckpointError, DataError)
+"""the package's own errors, printed as one ``error:`` line; anything else keeps its traceback"""
+
+
 def cli(argv=None) -> dict:
-    """The recipe's command line: parse (with the env's preset), train, print the summary."""
-    cfg = parse_config(Config, argv, defaults_for=sequence_model_defaults, description=__doc__)
-    with error_boundary(TransferMismatchError, NonFiniteLossError, FileNotFoundError):
+    """The recipe's command line: parse (with the env's preset), check, train, print the
+    summary; the package's errors end it with one ``error:`` line and exit code 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    run: dict[str, str] = {}
+
+    def note(error: BaseException) -> str:  # a non-finite loss: where to resume from
+        return last_good_checkpoint(run["folder"]) if (
+            isinstance(error, NonFiniteLossError) and run) else ""
+
+    with error_boundary(*RUN_ERRORS, note=note):
+        if any(a == "--resume" or a.startswith("--resume=") for a in argv):
+            cfg = parse_config(Resume, argv, description=__doc__)
+            run["folder"] = cfg.resume
+        else:
+            cfg = parse_config(Config, argv, defaults_for=sequence_model_defaults,
+                               description=__doc__)
+            run["folder"] = cfg.out
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if not k.startswith("mse_per")}, indent=2))
     return summary
