@@ -145,6 +145,16 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *,
     return config
 
 
+def given_flags(cls: type, argv: Sequence[str]) -> dict[str, Any]:
+    """``{field: value}`` for only the flags of ``cls`` that ``argv`` names (e.g. a recipe's
+    ``--stage-args`` passed on to another config)."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    parser = build_parser(cls, defaults={n: argparse.SUPPRESS for n in names})
+    parser.exit_on_error = False
+    args = vars(parser.parse_args(list(argv)))
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in args.items()}
+
+
 def config_from_dict(cls: type[T], values: dict) -> T:
     """Rebuild a config saved with ``dataclasses.asdict`` (lists back to tuples); a saved key the
     class no longer has, or a field the saved config lacks, raises ``ValueError`` naming it."""

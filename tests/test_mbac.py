@@ -286,3 +286,42 @@ def test_return_normalisation_scales_the_actor_loss_by_the_percentile_range():
     b = normed(z)
     scale = float(b["return_range"].clamp(min=1.0))
     torch.testing.assert_close(b["loss_actor"], a["loss_actor"] / scale)
+
+
+def test_value_range_keeps_every_lambda_return_inside_the_possible_values():
+    wm = world_model((2,), d_z=3)
+    reward = make_reward_module(3, 1, reward_range=(0.0, 1.0))
+    env = LatentImaginationEnv(wm, reward)
+    critic = make_critic(3)
+    with torch.no_grad():  # a critic that overestimates wildly
+        critic.module[-1].bias.fill_(1e4)
+    loss = ImaginedActorCriticLoss(make_actor(3, env.action_spec), critic, env, horizon=6,
+                                   gamma=0.9, value_range=(0.0, 10.0))
+    free = ImaginedActorCriticLoss(make_actor(3, env.action_spec), critic, env, horizon=6,
+                                   gamma=0.9)
+    z = TensorDict(z=torch.randn(32, 3), batch_size=[32])
+    assert 0.0 <= loss(z)["lambda_return"].item() <= 10.0
+    assert free(z)["lambda_return"].item() > 1e3
+
+
+def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_stages(tmp_path):
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    tiny = ("--init-steps 40 --warmup-updates 2 --traj-len 20 --collect-every 2 --eval-every 10000 "
+            "--eval-episodes 1 --final-episodes 1 --batch-size 4 --seq-len 8 --d-y 4 --d-z 3 "
+            "--conv-channels 8 8 8 --fisher-batches 1")
+    cfg = curriculum.Config(out=str(tmp_path / "cur"), state_env_steps=240, pixel_env_steps=240,
+                            stage_args=tiny, threads=1, progress=False, preset="cpu")
+    summary = curriculum.main(cfg)
+    state = load_checkpoint(tmp_path / "cur" / "state" / "checkpoint.pt")
+    pixels = load_checkpoint(tmp_path / "cur" / "pixels" / "checkpoint.pt")
+    assert pixels["config"]["init_from"].endswith("state/checkpoint.pt")
+    assert pixels["config"]["method"] == "bu" and "curriculum" in pixels["model_trainer"]
+    # the pixel agent started from the state agent's actor (same latent space)
+    assert summary["state_env_steps"] == 240 and summary["pixel_env_steps"] == 240
+    assert {"pixel_return", "random_return", "state_base_return"} <= set(summary)
+    assert summary["state_base_return"] == state["evals"][-1]["return_standard"]
+    before = (tmp_path / "cur" / "state" / "summary.json").stat().st_mtime
+    again = curriculum.main(cfg)  # finished stages are reused, not retrained
+    assert again["pixel_return"] == summary["pixel_return"]
+    assert (tmp_path / "cur" / "state" / "summary.json").stat().st_mtime == before

@@ -70,6 +70,9 @@ class MBACConfig(WorldModelTrainingConfig):
     AVX-512 BF16 (or on a GPU), float32 elsewhere"""
     agent_from: str | None = None
     """MBAC checkpoint whose actor and critic are loaded (the -Agent runs of Figure 5.9)"""
+    agent_from_reward: bool = False
+    """with --agent-from, also load its reward model r(z, u) (meaningful when ψ comes from the
+    same run, so that z means the same: the curriculum's pixel stage)"""
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
@@ -124,6 +127,9 @@ class MBACConfig(WorldModelTrainingConfig):
     return_norm: bool = False
     """scale the actor's λ-returns by max(1, their 5-95 percentile range), as DreamerV3 (off:
     the thesis' objective)"""
+    value_bound: bool = False
+    """clamp the target critic's bootstrap into the values that can exist, [0, action repeat /
+    (1 − γ)] with the bounded reward model (off: the thesis' unclamped TD(λ) targets)"""
     entropy_coef: float = 1e-3
     """η of the actor's entropy bonus (keeps exploring while the sparse reward is unseen)"""
     target_tau: float = 0.01
@@ -234,7 +240,8 @@ class MBACAgent:
         ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
                                           horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
                                           entropy_coef=cfg.entropy_coef,
-                                          return_norm=cfg.return_norm)
+                                          return_norm=cfg.return_norm,
+                                          value_range=self._value_range())
         self.ac_trainer = ActorCriticTrainer(ac_loss, lr_actor=cfg.lr_actor,
                                              lr_critic=cfg.lr_critic,
                                              grad_clip=cfg.ac_grad_clip,
@@ -263,6 +270,14 @@ class MBACAgent:
         return make_env(self.cfg.env, action_repeat=self.cfg.action_repeat, max_steps=steps,
                         seed=seed, **kwargs)
 
+    def _value_range(self) -> tuple[float, float] | None:
+        """``[0, r_max / (1 − γ)]`` with ``value_bound`` (rewards lie in ``[0, action repeat]``
+        per decision), else None."""
+        cfg = self.cfg
+        if not cfg.value_bound:
+            return None
+        return 0.0, cfg.action_repeat / (1.0 - cfg.gamma)
+
     def _on_model_device(self, env):
         """``env`` (simulated on the CPU) with its outputs on the model's device and the actions
         cast back, so that the filter and the actor run where their weights are."""
@@ -277,11 +292,13 @@ class MBACAgent:
             raise ConfigError(f"--agent-from {self.cfg.agent_from} is not an MBAC checkpoint (it "
                               f"has no 'agent')")
         own = self.agent.state_dict()
-        keep = {k: v for k, v in state.items() if k.startswith(("actor.", "critic."))}
+        parts = ("actor.", "critic.", "reward_model.") if self.cfg.agent_from_reward else (
+            "actor.", "critic.")
+        keep = {k: v for k, v in state.items() if k.startswith(parts)}
         bad = [k for k, v in keep.items() if k not in own or own[k].shape != v.shape]
         if bad:
             raise ConfigError(f"--agent-from does not fit this agent ({bad[:3]}...): the latent "
-                             f"size d_z and the actor / critic widths must match")
+                             f"size d_z and the actor / critic / reward widths must match")
         self.agent.load_state_dict(keep, strict=False)
 
     # -- counters ------------------------------------------------------------------------------

@@ -65,20 +65,26 @@ SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "cpu")] = SEQUENCE_MODEL_PRESET
 _MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, seq_len=32,
                   traj_len=200, collect_every=200, init_steps=10_000, warmup_updates=40_000,
                   env_steps=500_000, eval_every=20_000, imagine_starts=0, minutes=0.0)
+# The cpu presets (docs/method.md, "cpu presets", with the measurements behind each change):
+# CPU-sized widths (128 where the thesis has 256, 256 for the 512-wide state encoder / decoder;
+# the same ψ widths on state and pixels so that ψ transfers), 100-decision trajectories with one
+# update per collected decision, 2,500 random warm-up decisions, DreamerV3's return
+# normalisation and bootstrap values clamped into the possible range.
+_CPU_WIDTHS = dict(vector_hidden=(256, 256), z_hidden=(128, 128), y_dec_hidden=(128, 128),
+                   init_hidden=(128, 128), reward_hidden=(128, 128), critic_hidden=(128, 128))
+_MBAC_CPU = dict(_CPU_WIDTHS, d_y=16, d_z=6, seq_len=32, traj_len=100, collect_every=100,
+                 init_steps=2500, imagine_starts=256, return_norm=True, value_bound=True)
 MBAC_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "full"): _MBAC_FULL,
-    ("pendulum-pixels", "cpu"): dict(d_y=16, d_z=6, conv_channels=(16, 32, 64), batch_size=16,
-                                     seq_len=32, traj_len=100, collect_every=100,
-                                     init_steps=10_000, warmup_updates=1500, env_steps=60_000,
-                                     eval_every=8000, imagine_starts=256, minutes=20.0),
+    ("pendulum-pixels", "cpu"): dict(_MBAC_CPU, conv_channels=(16, 32, 64), batch_size=16,
+                                     warmup_updates=1500, env_steps=100_000, eval_every=8000,
+                                     minutes=20.0),
     ("pendulum-state", "full"): dict(d_y=32, d_z=8, batch_size=128, seq_len=32, traj_len=200,
                                      collect_every=200, init_steps=10_000, warmup_updates=10_000,
                                      env_steps=100_000, eval_every=10_000, imagine_starts=0,
                                      minutes=0.0),
-    ("pendulum-state", "cpu"): dict(d_y=16, d_z=6, batch_size=64, seq_len=32, traj_len=200,
-                                    collect_every=100, init_steps=10_000, warmup_updates=3000,
-                                    env_steps=100_000, eval_every=10_000, imagine_starts=256,
-                                    minutes=0.0),
+    ("pendulum-state", "cpu"): dict(_MBAC_CPU, batch_size=64, warmup_updates=1000,
+                                    env_steps=100_000, eval_every=10_000, minutes=40.0),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]

@@ -46,6 +46,9 @@ class ImaginedActorCriticLoss(LossModule):
         return_norm: divide the actor's λ-returns by ``max(1, S)``, S an exponential moving
             average (``return_norm_decay``) of their 5th-to-95th percentile range (DreamerV3);
             off: the thesis' plain objective. ``S`` is logged as ``return_range``.
+        value_range: ``(low, high)`` of the values that can exist (e.g. ``(0, r_max / (1 − γ))``
+            for rewards in ``[0, r_max]``): the target critic's bootstrap is clamped into it, so
+            the λ-returns (and the critic's targets) stay inside; None: unclamped (the thesis).
 
     Example:
         >>> from mbac_dssm.agents.imagined_env import LatentImaginationEnv
@@ -95,7 +98,8 @@ class ImaginedActorCriticLoss(LossModule):
     def __init__(self, actor: TensorDictModule, critic: TensorDictModule, imagined_env: EnvBase,
                  *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95,
                  entropy_coef: float = 0.0, fast_imagination: bool = True,
-                 return_norm: bool = False, return_norm_decay: float = 0.99):
+                 return_norm: bool = False, return_norm_decay: float = 0.99,
+                 value_range: tuple[float, float] | None = None):
         super().__init__()
         self.actor_network = actor
         self.convert_to_functional(critic, "value_network", create_target_params=True)
@@ -105,6 +109,7 @@ class ImaginedActorCriticLoss(LossModule):
         self.entropy_coef = float(entropy_coef)
         self.fast_imagination = bool(fast_imagination)
         self.return_norm, self.return_norm_decay = bool(return_norm), float(return_norm_decay)
+        self.value_range = None if value_range is None else tuple(float(v) for v in value_range)
         self.register_buffer("return_range", torch.tensor(float("nan")))
         self.make_value_estimator(ValueEstimators.TDLambda, gamma=self.gamma, lmbda=self.lmbda)
 
@@ -161,6 +166,8 @@ class ImaginedActorCriticLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         traj = self.imagine(tensordict)
         next_value = self._values(traj.get("next"), target=True)  # V_target(z_{t+1})
+        if self.value_range is not None:  # a bootstrap outside the possible values is wrong
+            next_value = next_value.clamp(*self.value_range)
         lambda_return = self.value_estimator.value_estimate(traj, next_value=next_value)
         discount = torch.full_like(lambda_return, self.gamma)
         discount[:, 0] = 1.0

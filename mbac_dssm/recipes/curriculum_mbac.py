@@ -20,12 +20,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shlex
 from pathlib import Path
 from typing import Literal
 
 from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.presets import mbac_defaults, with_preset
-from mbac_dssm.cli import check_fields, error_boundary, parse_config
+from mbac_dssm.cli import check_fields, error_boundary, given_flags, parse_config
 from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
 
 
@@ -39,16 +40,21 @@ class Config:
     """preset of both stages (auto: full on a GPU, cpu otherwise)"""
     method: Literal["pt", "bu"] = "bu"
     """how the pixel agent uses the state base's world model"""
-    agent_from_base: bool = False
-    """also start the pixel agent's actor and critic from the state agent's"""
+    agent_from_base: bool = True
+    """start the pixel agent's actor, critic and reward model from the state agent's (they act
+    on the same latent space: ψ is shared and held near ψ*); off: only ψ transfers (the thesis'
+    MBAC-DVBF-BU)"""
     state_env_steps: int = 100_000
     """env steps of the state base"""
-    state_minutes: float = 20.0
+    state_minutes: float = 18.0
     """wall-time limit of the state base (0: none)"""
     pixel_env_steps: int = 100_000
     """env steps of the pixel agent"""
-    pixel_minutes: float = 20.0
+    pixel_minutes: float = 18.0
     """wall-time limit of the pixel agent (0: none)"""
+    stage_args: str = ""
+    """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
+    pixel_pendulum_mbac.py flags)"""
     threads: int | None = None
     """CPU threads for torch (default: torch's choice, the machine's cores)"""
     progress: bool = True
@@ -66,7 +72,8 @@ def stage(folder: Path, **values) -> dict:
 
 def main(cfg: Config) -> dict:
     out = Path(cfg.out)
-    common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress)
+    common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress,
+                  **given_flags(MBACConfig, shlex.split(cfg.stage_args)))
     # 1. the base task: raw-state pendulum
     state = stage(out / "state", env="pendulum-state", env_steps=cfg.state_env_steps,
                   minutes=cfg.state_minutes, **common)
@@ -74,6 +81,7 @@ def main(cfg: Config) -> dict:
     # 2. the target task: pixel pendulum, ψ (and the constraint) from the base
     pixels = stage(out / "pixels", env="pendulum-pixels", method=cfg.method, init_from=base,
                    agent_from=base if cfg.agent_from_base else None,
+                   agent_from_reward=cfg.agent_from_base,
                    env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes, **common)
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
