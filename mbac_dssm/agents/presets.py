@@ -37,19 +37,26 @@ _CARTPOLE = dict(d_y=8, d_z=4, obs_scale=0.1, zeta_rec=-2.0, lambda_rec_init=10.
 _PIXELS = dict(d_y=8, d_z=4, obs_scale=PIXEL_OBS_SCALE, lambda_rec_init=100.0, nu_rec=1.0,
                lambda_bu_init=4.0, nu_bu=100.0, zeta_bu=0.3)
 
+# CPU-sized world-model widths (128 where the thesis has 256, 256 for the 512-wide vector encoder
+# and decoder), the same in every cpu preset so that a cpu base transfers into any cpu target; on
+# pendulum-state they learn as well in the same updates (docs/results.md, "CPU-sized widths").
+_CPU_WM_WIDTHS = dict(vector_hidden=(256, 256), z_hidden=(128, 128), y_dec_hidden=(128, 128),
+                      init_hidden=(128, 128))
+
 SEQUENCE_MODEL_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-state", "full"): dict(_STATE_PENDULUM, batch_size=512, seq_len=32, episodes=3000,
                                      steps=100),
-    ("pendulum-state", "cpu"): dict(_STATE_PENDULUM, batch_size=64, seq_len=32, episodes=1000,
-                                    steps=100),
+    ("pendulum-state", "cpu"): dict(_STATE_PENDULUM, **_CPU_WM_WIDTHS, batch_size=64, seq_len=32,
+                                    episodes=1000, steps=100),
     ("cartpole-state", "full"): dict(_CARTPOLE, batch_size=512, seq_len=8, episodes=1000,
                                      steps=100),
-    ("cartpole-state", "cpu"): dict(_CARTPOLE, batch_size=128, seq_len=16, episodes=1000,
-                                    steps=100),
+    ("cartpole-state", "cpu"): dict(_CARTPOLE, **_CPU_WM_WIDTHS, batch_size=128, seq_len=16,
+                                    episodes=1000, steps=100),
     ("pendulum-pixels", "full"): dict(_PIXELS, zeta_rec=3.0, batch_size=128, seq_len=40,
                                       episodes=1000, steps=100, conv_channels=(32, 64, 128)),
-    ("pendulum-pixels", "cpu"): dict(_PIXELS, zeta_rec=10.0, batch_size=16, seq_len=32,
-                                     episodes=400, steps=100, conv_channels=(16, 32, 64)),
+    ("pendulum-pixels", "cpu"): dict(_PIXELS, **_CPU_WM_WIDTHS, zeta_rec=10.0, batch_size=16,
+                                     seq_len=32, episodes=400, steps=100,
+                                     conv_channels=(16, 32, 64)),
 }
 SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "full")] = SEQUENCE_MODEL_PRESETS[
     ("pendulum-pixels", "full")]
@@ -70,10 +77,9 @@ _MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, se
 # the same ψ widths on state and pixels so that ψ transfers), 100-decision trajectories with one
 # update per collected decision, 2,500 random warm-up decisions, DreamerV3's return
 # normalisation and bootstrap values clamped into the possible range.
-_CPU_WIDTHS = dict(vector_hidden=(256, 256), z_hidden=(128, 128), y_dec_hidden=(128, 128),
-                   init_hidden=(128, 128), reward_hidden=(128, 128), critic_hidden=(128, 128))
-_MBAC_CPU = dict(_CPU_WIDTHS, d_y=16, d_z=6, seq_len=32, traj_len=100, collect_every=100,
-                 init_steps=2500, imagine_starts=256, return_norm=True, value_bound=True)
+_MBAC_CPU = dict(_CPU_WM_WIDTHS, reward_hidden=(128, 128), critic_hidden=(128, 128), d_y=16,
+                 d_z=6, seq_len=32, traj_len=100, collect_every=100, init_steps=2500,
+                 imagine_starts=256, return_norm=True, value_bound=True)
 MBAC_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "full"): _MBAC_FULL,
     ("pendulum-pixels", "cpu"): dict(_MBAC_CPU, conv_channels=(16, 32, 64), batch_size=16,
