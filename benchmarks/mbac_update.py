@@ -5,11 +5,11 @@ a replay of random trajectories, and times: replay sampling, the world-model ste
 model, backward, Adam), imagination (forward only), the actor-critic step (imagination, λ-returns,
 backward, two Adam steps, target update), the whole update, and one acting decision (online
 filter + actor). Ratios are against the first configuration measured in the same run (by
-default the state cpu preset in float32 with the env-rollout imagination: the update as it was
-before the speed work).
+default the state cpu preset's batch with the thesis' widths, float32 and the env-rollout
+imagination: the update as it was before the speed work, commit 9160586).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/mbac_update.py --threads 1
-    MUJOCO_GL=egl .venv/bin/python benchmarks/mbac_update.py --configs state-cpu-f32 state-cpu-bf16
+    MUJOCO_GL=egl .venv/bin/python benchmarks/mbac_update.py --configs state-cpu-f32 state-full-bf16
 """
 from __future__ import annotations
 
@@ -24,21 +24,25 @@ import torch
 
 from mbac_dssm.modules.networks import native_bfloat16
 
-# name: (env, preset, precision of MLPs and convs, imagination through env.rollout)
+THESIS_WIDTHS = dict(vector_hidden=(512, 512), z_hidden=(256, 256), y_dec_hidden=(256, 256),
+                     init_hidden=(256, 256), reward_hidden=(256, 256), critic_hidden=(256, 256))
+"""Tables B.1-B.3 (the cpu presets before the speed work used them)"""
+
+# name: (env, preset, precision of MLPs and convs, imagination through env.rollout, overrides)
 CONFIGS = {
-    "state-cpu-f32-rollout": ("pendulum-state", "cpu", "float32", True),
-    "state-cpu-f32": ("pendulum-state", "cpu", "float32", False),
-    "state-cpu-bf16": ("pendulum-state", "cpu", "bfloat16", False),
-    "pixels-cpu-f32-rollout": ("pendulum-pixels", "cpu", "float32", True),
-    "pixels-cpu-f32": ("pendulum-pixels", "cpu", "float32", False),
-    "pixels-cpu-bf16": ("pendulum-pixels", "cpu", "bfloat16", False),
-    "state-full-f32": ("pendulum-state", "full", "float32", False),
-    "state-full-bf16": ("pendulum-state", "full", "bfloat16", False),
-    "pixels-full-f32": ("pendulum-pixels", "full", "float32", False),
-    "pixels-full-bf16": ("pendulum-pixels", "full", "bfloat16", False),
+    "state-thesis-f32-rollout": ("pendulum-state", "cpu", "float32", True, THESIS_WIDTHS),
+    "state-cpu-f32": ("pendulum-state", "cpu", "float32", False, {}),
+    "state-cpu-bf16": ("pendulum-state", "cpu", "bfloat16", False, {}),
+    "pixels-thesis-f32-rollout": ("pendulum-pixels", "cpu", "float32", True, THESIS_WIDTHS),
+    "pixels-cpu-f32": ("pendulum-pixels", "cpu", "float32", False, {}),
+    "pixels-cpu-bf16": ("pendulum-pixels", "cpu", "bfloat16", False, {}),
+    "state-full-f32": ("pendulum-state", "full", "float32", False, {}),
+    "state-full-bf16": ("pendulum-state", "full", "bfloat16", False, {}),
+    "pixels-full-f32": ("pendulum-pixels", "full", "float32", False, {}),
+    "pixels-full-bf16": ("pendulum-pixels", "full", "bfloat16", False, {}),
 }
-DEFAULT = ["state-cpu-f32-rollout", "state-cpu-f32", "state-cpu-bf16", "pixels-cpu-f32-rollout",
-           "pixels-cpu-f32", "pixels-cpu-bf16"]
+DEFAULT = ["state-thesis-f32-rollout", "state-cpu-f32", "state-cpu-bf16",
+           "pixels-thesis-f32-rollout", "pixels-cpu-f32", "pixels-cpu-bf16"]
 
 
 def _time(fn, reps: int) -> float:
@@ -59,10 +63,11 @@ def measure(name: str, reps: int, threads: int) -> dict:
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    env, preset, precision, rollout = CONFIGS[name]
+    env, preset, precision, rollout, overrides = CONFIGS[name]
     cfg = with_preset(MBACConfig, mbac_defaults, env=env, preset=preset, device="cpu",
                       mlp_precision=precision, conv_precision=precision, progress=False,
-                      out=f"/tmp/mbac-update-bench/{name}", buffer_size=4000)
+                      out=f"/tmp/mbac-update-bench/{name}-{time.time_ns()}", buffer_size=20_000,
+                      **overrides)
     agent = MBACAgent(cfg)
     loss = agent.ac_trainer.loss
     if hasattr(loss, "fast_imagination"):
