@@ -1,8 +1,6 @@
 """The sequence-model recipe end to end on tiny data, its checks, and a learning test."""
 import json
 import math
-import sys
-from pathlib import Path
 
 import pytest
 import torch

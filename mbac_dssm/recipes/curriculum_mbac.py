@@ -28,6 +28,7 @@ from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.presets import mbac_defaults, with_preset
 from mbac_dssm.cli import check_fields, error_boundary, given_flags, parse_config
 from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+from mbac_dssm.recipes.command import RUN_ERRORS
 
 
 @dataclasses.dataclass
@@ -97,7 +98,7 @@ def main(cfg: Config) -> dict:
 
 def cli(argv=None) -> dict:
     """Parse, check both stages' values before either runs (one ``error:`` line), run."""
-    with error_boundary(*mbac.RUN_ERRORS):
+    with error_boundary(*RUN_ERRORS):
         cfg = parse_config(Config, argv, description=__doc__)
         check_fields(cfg, non_negative=("seed", "state_minutes", "pixel_minutes"))
         summary = main(cfg)

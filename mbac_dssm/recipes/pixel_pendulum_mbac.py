@@ -20,52 +20,29 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
-from pathlib import Path
 
 import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend before anything loads it
 import torch
 from tqdm.auto import tqdm
 
-from mbac_dssm.agents.checkpoint import (NonFiniteCheckpointError, claim_run_folder,
-                                         last_good_checkpoint)
+from mbac_dssm.agents.checkpoint import claim_run_folder
 from mbac_dssm.agents.mbac import Clock, MBACAgent, MBACConfig, summary_of
 from mbac_dssm.agents.presets import mbac_defaults
-from mbac_dssm.agents.transfer import TransferMismatchError
-from mbac_dssm.agents.world_model_training import NonFiniteLossError
-from mbac_dssm.cli import ConfigError, check_fields, error_boundary, parse_config
-from mbac_dssm.data import DataError
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.rollouts import rollout_video
+from mbac_dssm.recipes.command import ResumeRun, run_command
 
-
-RUN_ERRORS = (TransferMismatchError, NonFiniteLossError, NonFiniteCheckpointError, DataError)
-"""the package's own errors, printed as one ``error:`` line (with the last good checkpoint for
-a non-finite loss); anything else keeps its traceback"""
 
 Config = MBACConfig
 """the recipe's flags: every field of :class:`~mbac_dssm.agents.mbac.MBACConfig`"""
 
 
 @dataclasses.dataclass
-class Resume:
+class Resume(ResumeRun):
     """``--resume RUN``: continue a run with the config saved in its folder."""
 
-    resume: str
-    """run folder to continue from its last checkpoint (the other flags come from its
-    config.json, except these)"""
     env_steps: int | None = None
     """extend the run to this many env steps (default: the saved value)"""
-    minutes: float | None = None
-    """a new wall-time limit in minutes, counted from the run's start (default: the saved one)"""
-    progress: bool = True
-    """show tqdm progress bars"""
-
-    def validate(self) -> None:
-        """Refuse bad extensions and a folder without a checkpoint before anything is built."""
-        check_fields(self, non_negative=("minutes",))
-        if not (Path(self.resume) / "checkpoint.pt").is_file():
-            raise ConfigError(f"--resume {self.resume}: no checkpoint.pt there to continue")
 
 
 def start(cfg: MBACConfig | Resume) -> MBACAgent:
@@ -209,22 +186,7 @@ def finish(agent: MBACAgent, logger, clock: Clock) -> dict:
 def cli(config_cls: type = Config, argv=None, description: str = __doc__) -> dict:
     """The recipe's command line: parse (with the env's preset), check, run, print the summary;
     the package's errors end it with one ``error:`` line and exit code 2."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    run: dict[str, str] = {}
-
-    def note(error: BaseException) -> str:  # a non-finite loss: where to resume from
-        return last_good_checkpoint(run["folder"]) if (
-            isinstance(error, NonFiniteLossError) and run) else ""
-
-    with error_boundary(*RUN_ERRORS, note=note):
-        if any(a == "--resume" or a.startswith("--resume=") for a in argv):
-            cfg = parse_config(Resume, argv, description=description)
-            run["folder"] = cfg.resume
-        else:
-            cfg = parse_config(config_cls, argv, defaults_for=mbac_defaults,
-                               description=description)
-            run["folder"] = cfg.out
-        result = main(cfg)
+    result = run_command(main, config_cls, Resume, mbac_defaults, argv, description)
     print(json.dumps(result, indent=2))
     return result
 

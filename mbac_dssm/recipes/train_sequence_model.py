@@ -15,27 +15,24 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
 
-from mbac_dssm.agents.checkpoint import (CheckpointError, NonFiniteCheckpointError,
-                                         claim_run_folder, global_rng_state,
-                                         last_good_checkpoint, load_checkpoint, require_keys,
-                                         save_checkpoint, set_global_rng_state)
+from mbac_dssm.agents.checkpoint import (CheckpointError, claim_run_folder, global_rng_state,
+                                         load_checkpoint, require_keys, save_checkpoint,
+                                         set_global_rng_state)
 from mbac_dssm.agents.presets import resolve_machine, sequence_model_defaults
-from mbac_dssm.agents.transfer import TransferMismatchError
-from mbac_dssm.agents.world_model_training import (EnvName, NonFiniteLossError, WorldModelTrainingConfig,
+from mbac_dssm.agents.world_model_training import (EnvName, WorldModelTrainingConfig,
                                                    build_world_model_training,
                                                    transfer_payload_of)
-from mbac_dssm.cli import (ConfigError, check_fields, config_from_dict, error_boundary,
-                           parse_config)
-from mbac_dssm.data import DataError, SequenceDataset, collect_dataset
+from mbac_dssm.cli import ConfigError, config_from_dict
+from mbac_dssm.data import SequenceDataset, collect_dataset
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.report import heldout_elbo, sequence_model_report
+from mbac_dssm.recipes.command import ResumeRun, run_command
 
 MSE_HORIZON = 30
 """open-loop steps of the MSE-30 metric (§4.2.2)"""
@@ -83,23 +80,11 @@ class Config(WorldModelTrainingConfig):
 
 
 @dataclasses.dataclass
-class Resume:
-    """``--resume RUN``: continue a run with the config saved in its checkpoint."""
+class Resume(ResumeRun):
+    """``--resume RUN``: continue a run with the config saved in its folder."""
 
-    resume: str
-    """run folder to continue from its last checkpoint (model, optimiser, REWO and curriculum
-    state, RNG, history)"""
     updates: int | None = None
     """extend the run to this many updates (default: the saved value)"""
-    minutes: float | None = None
-    """a new wall-time limit in minutes, counted from the run's start (default: the saved one)"""
-    progress: bool = True
-    """show tqdm progress bars"""
-
-    def validate(self) -> None:
-        check_fields(self, non_negative=("minutes",))
-        if not (Path(self.resume) / "checkpoint.pt").is_file():
-            raise ConfigError(f"--resume {self.resume}: no checkpoint.pt there to continue")
 
 
 def prepare(cfg: Config | Resume) -> tuple[Config, dict | None]:
@@ -244,29 +229,10 @@ def validate(world_model, dataset, val_loader, update, start, logger) -> dict:
     return row
 
 
-RUN_ERRORS = (TransferMismatchError, NonFiniteLossError, NonFiniteCheckpointError, DataError)
-"""the package's own errors, printed as one ``error:`` line; anything else keeps its traceback"""
-
-
 def cli(argv=None) -> dict:
     """The recipe's command line: parse (with the env's preset), check, train, print the
     summary; the package's errors end it with one ``error:`` line and exit code 2."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    run: dict[str, str] = {}
-
-    def note(error: BaseException) -> str:  # a non-finite loss: where to resume from
-        return last_good_checkpoint(run["folder"]) if (
-            isinstance(error, NonFiniteLossError) and run) else ""
-
-    with error_boundary(*RUN_ERRORS, note=note):
-        if any(a == "--resume" or a.startswith("--resume=") for a in argv):
-            cfg = parse_config(Resume, argv, description=__doc__)
-            run["folder"] = cfg.resume
-        else:
-            cfg = parse_config(Config, argv, defaults_for=sequence_model_defaults,
-                               description=__doc__)
-            run["folder"] = cfg.out
-        summary = main(cfg)
+    summary = run_command(main, Config, Resume, sequence_model_defaults, argv, __doc__)
     print(json.dumps({k: v for k, v in summary.items() if not k.startswith("mse_per")}, indent=2))
     return summary
 
