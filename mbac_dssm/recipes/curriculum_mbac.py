@@ -47,11 +47,11 @@ class Config:
     MBAC-DVBF-BU)"""
     state_env_steps: int = 100_000
     """env steps of the state base"""
-    state_minutes: float = 18.0
+    state_minutes: float = 25.0
     """wall-time limit of the state base (0: none)"""
     pixel_env_steps: int = 100_000
     """env steps of the pixel agent"""
-    pixel_minutes: float = 18.0
+    pixel_minutes: float = 15.0
     """wall-time limit of the pixel agent (0: none)"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
