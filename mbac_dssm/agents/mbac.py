@@ -28,7 +28,6 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
-from torch import nn
 from torchrl.envs import DeviceCastTransform, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
@@ -49,7 +48,7 @@ from mbac_dssm.data import (DataError, dump_replay, episode_to_steps, load_repla
 from mbac_dssm.envs import get_task, make_env, standard_episode_steps
 from mbac_dssm.envs.policies import UniformRandomPolicy
 from mbac_dssm.evaluation.rollouts import evaluate_policy
-from mbac_dssm.modules.agent import make_actor, make_critic, make_reward_module
+from mbac_dssm.modules.agent import LatentAgent
 from mbac_dssm.modules.networks import set_mlp_precision
 from mbac_dssm.objectives.actor_critic import ImaginedActorCriticLoss
 from mbac_dssm.objectives.reward import RewardModelLoss
@@ -181,22 +180,6 @@ class MBACConfig(WorldModelTrainingConfig):
                               f"{self.traj_len}: {warmup} decisions)")
         if self.agent_from and not Path(self.agent_from).is_file():
             raise ConfigError(f"--agent-from {self.agent_from}: no such checkpoint")
-
-
-class LatentAgent(nn.Module):
-    """Reward model, actor and critic over the latent state (Table B.3 sizes by default); the
-    reward model is bounded to ``reward_range`` when given (see
-    :class:`~mbac_dssm.modules.agent.RewardModel`)."""
-
-    def __init__(self, d_z: int, action_spec, *, reward_hidden=(256, 256),
-                 actor_hidden=(128, 128), critic_hidden=(256, 256),
-                 reward_range: tuple[float, float] | None = None):
-        super().__init__()
-        d_u = action_spec.shape[-1]
-        self.reward_model = make_reward_module(d_z, d_u, reward_hidden,
-                                               reward_range=reward_range)
-        self.actor = make_actor(d_z, action_spec, actor_hidden)
-        self.critic = make_critic(d_z, critic_hidden)
 
 
 class MBACAgent:

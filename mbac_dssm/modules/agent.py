@@ -132,3 +132,19 @@ def make_critic(d_z: int, hidden: Sequence[int] = (256, 256), *,
                 latent_key: NestedKey = "z") -> ValueOperator:
     """``V(z)``: MLP (Table B.3: 256-256), in ``[latent_key]`` out ``["state_value"]``."""
     return ValueOperator(mlp(d_z, 1, hidden), in_keys=[latent_key], out_keys=["state_value"])
+
+
+class LatentAgent(nn.Module):
+    """Reward model, actor and critic over the latent state (Table B.3 sizes by default); the
+    reward model is bounded to ``reward_range`` when given (see
+    :class:`~mbac_dssm.modules.agent.RewardModel`)."""
+
+    def __init__(self, d_z: int, action_spec, *, reward_hidden=(256, 256),
+                 actor_hidden=(128, 128), critic_hidden=(256, 256),
+                 reward_range: tuple[float, float] | None = None):
+        super().__init__()
+        d_u = action_spec.shape[-1]
+        self.reward_model = make_reward_module(d_z, d_u, reward_hidden,
+                                               reward_range=reward_range)
+        self.actor = make_actor(d_z, action_spec, actor_hidden)
+        self.critic = make_critic(d_z, critic_hidden)
