@@ -5,9 +5,9 @@
 #   MBAC_TORCH=auto (default)  the CUDA build when a CUDA driver is present (nvidia-smi runs),
 #                              the CPU build otherwise;
 #   MBAC_TORCH=cpu | cuda      force one of them.
-# The CPU build comes from PyTorch's CPU index (MBAC_TORCH_CPU_INDEX); where that index cannot be
-# reached, pip's own configuration is used, which on the CPU-only machines of this project holds the
-# CPU wheel on disk. The CUDA build is PyPI's default torch==2.13.0 wheel (MBAC_TORCH_CUDA_INDEX
+# The CPU build comes from pip's own configuration, which on the CPU-only machines of this project
+# holds the CPU wheel on disk; elsewhere set MBAC_TORCH_CPU_INDEX to PyTorch's CPU wheel index
+# (PyPI's Linux wheel is the CUDA build, and the check below stops the script if pip took it). The CUDA build is PyPI's default torch==2.13.0 wheel (MBAC_TORCH_CUDA_INDEX
 # picks another CUDA index, e.g. https://download.pytorch.org/whl/cu126). Either way the installed
 # build is checked, so a CPU-only request never ends with a multi-GB CUDA wheel or the reverse.
 # The package is then installed in editable mode with its test and plot extras. Re-running is
@@ -36,11 +36,10 @@ installed_build() {  # cpu, cuda or none: what torch in .venv was built for
 
 install_torch() {
   local pip=(.venv/bin/python -m pip install --quiet)
-  if [ "$build" = cpu ]; then
-    # one quick try (an unreachable index fails in seconds), then pip's own configuration
-    "${pip[@]}" --retries 1 --timeout 15 "torch==$TORCH_VERSION" \
-      --index-url "${MBAC_TORCH_CPU_INDEX:-https://download.pytorch.org/whl/cpu}" 2>/dev/null \
-      || "${pip[@]}" "torch==$TORCH_VERSION"
+  if [ "$build" = cpu ] && [ -n "${MBAC_TORCH_CPU_INDEX:-}" ]; then
+    "${pip[@]}" "torch==$TORCH_VERSION" --index-url "$MBAC_TORCH_CPU_INDEX"
+  elif [ "$build" = cpu ]; then
+    "${pip[@]}" "torch==$TORCH_VERSION"  # pip's configuration (here: the CPU wheel on disk)
   elif [ -n "${MBAC_TORCH_CUDA_INDEX:-}" ]; then
     "${pip[@]}" "torch==$TORCH_VERSION" --index-url "$MBAC_TORCH_CUDA_INDEX"
   else
