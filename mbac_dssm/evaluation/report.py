@@ -1,6 +1,8 @@
 """``report``: the numbers and pictures of a trained sequence model on a dataset."""
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import torch
@@ -59,3 +61,11 @@ def sequence_model_report(world_model: MultiLevelDVBF, dataset: SequenceDataset,
                           title=f"filtered z on validation episodes, coloured by {names[vel]}")
     world_model.train(was_training)
     return result
+
+
+def write_comparison(out, summary: dict, markdown: str) -> None:
+    """A comparison's ``compare.json`` (the summary) and ``compare.md`` (its table) in ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(summary, indent=2))
+    (out / "compare.md").write_text(markdown)

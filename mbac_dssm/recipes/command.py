@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 from typing import Callable, Sequence
@@ -57,3 +58,11 @@ def run_command(main: Callable, config_cls: type, resume_cls: type, defaults_for
                                description=description)
             run["folder"] = cfg.out
         return main(cfg)
+
+
+def plain_command(main: Callable, config_cls: type, argv: Sequence[str] | None,
+                  description: str | None) -> dict:
+    """A recipe without presets or resume (the comparisons): parse, run, print the summary."""
+    summary = main(parse_config(config_cls, argv, description=description))
+    print(json.dumps(summary, indent=2))
+    return summary

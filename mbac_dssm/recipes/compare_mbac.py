@@ -31,8 +31,9 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
-from mbac_dssm.cli import parse_config
 from mbac_dssm.evaluation.plots import plot_seed_bands
+from mbac_dssm.evaluation.report import write_comparison
+from mbac_dssm.recipes.command import plain_command
 from mbac_dssm.objectives import METHODS
 
 RECIPE = [sys.executable, "-m", "mbac_dssm.recipes.pixel_pendulum_mbac"]
@@ -173,16 +174,13 @@ def main(cfg: Config) -> dict:
     out = Path(cfg.out or f"runs/compare-mbac-{cfg.env}")
     results = run_all(cfg, out)
     summary = summarise(results)
-    (out / "compare.json").write_text(json.dumps(summary, indent=2))
-    (out / "compare.md").write_text(markdown(summary, cfg))
+    write_comparison(out, summary, markdown(summary, cfg))
     plot(results, out / "returns.png", f"{cfg.env}: MBAC evaluation return")
     return summary
 
 
 def cli(argv=None) -> dict:
-    summary = main(parse_config(Config, argv, description=__doc__))
-    print(json.dumps(summary, indent=2))
-    return summary
+    return plain_command(main, Config, argv, __doc__)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,11 @@ import numpy as np
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
 from mbac_dssm.agents.presets import sequence_model_defaults, with_preset
-from mbac_dssm.cli import parse_config
 from mbac_dssm.evaluation.plots import plot_seed_bands
+from mbac_dssm.evaluation.report import write_comparison
 from mbac_dssm.objectives import METHODS
 from mbac_dssm.recipes import train_sequence_model as seq
+from mbac_dssm.recipes.command import plain_command
 
 
 @dataclasses.dataclass
@@ -161,16 +162,13 @@ def main(cfg: Config) -> dict:
     cfg = dataclasses.replace(cfg, out=str(out))
     results = run_all(cfg)
     summary = summarise(results)
-    (out / "compare.json").write_text(json.dumps(summary, indent=2))
-    (out / "compare.md").write_text(markdown(summary, cfg))
+    write_comparison(out, summary, markdown(summary, cfg))
     plot(results, out / "curves.png", f"{cfg.env}: sequence-model training")
     return summary
 
 
 def cli(argv=None) -> dict:
-    summary = main(parse_config(Config, argv, description=__doc__))
-    print(json.dumps(summary, indent=2))
-    return summary
+    return plain_command(main, Config, argv, __doc__)
 
 
 if __name__ == "__main__":
