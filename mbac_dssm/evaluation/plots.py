@@ -80,6 +80,33 @@ def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Seq
     return _save(fig, out)
 
 
+def plot_iqm_bands(curves: Mapping[str, Mapping[str, Sequence[float]]], out: str | Path, *,
+                   x_label: str, y_label: str, title: str = "", confidence: float = 0.95,
+                   log_y: bool = False) -> Path:
+    """Sample-efficiency curves: per method ``{steps, iqm, ci_low, ci_high, runs}`` (those of
+    :func:`mbac_dssm.evaluation.stats.iqm_curve`); the line is the IQM over seeds, the band its
+    bootstrap confidence interval."""
+    plt = pyplot()
+    from matplotlib.ticker import MaxNLocator
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    for i, (method, c) in enumerate(curves.items()):
+        if not c["steps"]:
+            continue
+        ax.plot(c["steps"], c["iqm"], color=f"C{i}", label=f"{method} (n={c.get('runs', '?')})")
+        ax.fill_between(c["steps"], c["ci_low"], c["ci_high"], color=f"C{i}", alpha=0.2)
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(y_label)
+    ax.xaxis.set_major_locator(MaxNLocator(5))
+    if log_y:
+        ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"{title}\n(line: IQM over seeds, band: {100 * confidence:.0f} % stratified-"
+                 f"bootstrap CI)".strip(), fontsize=9)
+    fig.tight_layout()
+    return _save(fig, out)
+
+
 @torch.no_grad()
 def plot_reconstructions(world_model: MultiLevelDVBF, episode: TensorDictBase, obs_key: str,
                          out: str | Path, *, horizon: int = 30, observation_names=None,

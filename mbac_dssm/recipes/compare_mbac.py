@@ -3,45 +3,52 @@
     python recipes/compare_mbac.py --base runs/mbac-state/checkpoint.pt --seeds 0 1 2 --jobs 2 \\
         --run-args "--preset cpu --env-steps 48000 --minutes 40" --out runs/compare-mbac
 
-Every (method, seed) is one ``recipes/pixel_pendulum_mbac.py`` run in its own process, ``--jobs``
-of them at a time (each with ``--threads`` CPU threads), all with the same ``--run-args``, so the
-methods see the same env-step budget; d_y and d_z come from the base checkpoint (scratch too).
-Finished runs (a ``summary.json``) are reused and killed ones resumed from their checkpoint when
-the command is repeated, so a comparison can be extended seed by seed. The folder gets one run
-folder per method and seed (``<method>-s<seed>/``, with its log ``run.log``), and:
+Every (method, seed) is one ``recipes/pixel_pendulum_mbac.py`` run in its own process, all with
+the same ``--run-args``, so the methods see the same env-step budget; d_y and d_z come from the
+base checkpoint (scratch too). The runs are one sweep (:mod:`mbac_dssm.recipes.sweep`):
+``--backend local`` runs ``--jobs`` of them at a time on this machine (each with ``--threads``
+CPU threads), ``--backend ray --address auto`` makes each a Ray task that declares
+``--cpus-per-run`` and ``--gpus-per-run``, so that Ray packs them onto a cluster (``--out`` and
+``--base`` then on a path every node shares). Finished runs (a ``summary.json``) are reused and
+killed ones resumed from their checkpoint when the command is repeated, so a comparison can be
+extended seed by seed. The folder gets one run folder per method and seed (``<method>-s<seed>/``,
+with its log ``run.log``), and:
 
 * ``returns.png``: evaluation return against env steps, mean and min-max over seeds;
+* ``returns_iqm.png``: the same curves as the IQM over seeds with its 95 % bootstrap interval;
 * ``compare.json`` and ``compare.md``: per method the final return of every seed (deterministic
   policy, standard 1000-env-step episode, mean over the run's final episodes), its mean and
   standard deviation over seeds, the random policy's, the update at which the world model's
-  initial phase ended, and per seed whether pt / bu beat scratch of the same seed.
+  initial phase ended, and per seed whether pt / bu beat scratch of the same seed; and the
+  interval estimates of :mod:`mbac_dssm.evaluation.stats` (``intervals``): the IQM of the final
+  returns with its 95 % stratified-bootstrap interval, the probability that pt / bu beat scratch
+  at matched env steps, the IQM curves, and the env steps until the return first reaches
+  ``--reach-return``.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shlex
-import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
-from tqdm.auto import tqdm
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
-from mbac_dssm.evaluation.plots import plot_seed_bands
+from mbac_dssm.evaluation.plots import plot_iqm_bands, plot_seed_bands
 from mbac_dssm.evaluation.report import write_comparison
-from mbac_dssm.recipes.command import plain_command
+from mbac_dssm.evaluation.stats import IntervalConfig, interval_markdown, interval_report
 from mbac_dssm.objectives import METHODS
+from mbac_dssm.recipes.command import plain_command
+from mbac_dssm.recipes.sweep import Run, SweepConfig, check_backend, run_sweep
 
 RECIPE = [sys.executable, "-m", "mbac_dssm.recipes.pixel_pendulum_mbac"]
 """how every run is launched (its own process)"""
 
 
 @dataclasses.dataclass
-class Config:
+class Config(SweepConfig, IntervalConfig):
     base: str = ""
     """base-task checkpoint whose ψ and Fisher pt / bu start from (a pendulum-state MBAC or
     sequence-model run)"""
@@ -54,53 +61,37 @@ class Config:
     run_args: str = "--preset cpu"
     """further flags of every run, e.g. "--preset cpu --env-steps 48000 --minutes 40" (equal
     env steps need --env-steps with a --minutes limit that does not stop a run first)"""
-    jobs: int = 1
-    """runs at the same time, each in its own process"""
     threads: int | None = None
-    """CPU threads per run (default: the machine's cores / jobs)"""
+    """CPU threads per run (default: --cpus-per-run with --backend ray, else the machine's cores
+    / --jobs)"""
     out: str | None = None
-    """comparison folder (default: runs/compare-mbac-<env>)"""
+    """comparison folder (default: runs/compare-mbac-<env>; a shared path with --backend ray)"""
+    reach_return: float = 700.0
+    """the return R of "env steps to reach R" (the first evaluation at R or more)"""
 
 
 def run_command(cfg: Config, method: str, seed: int, run_dir: Path, wm_cfg: dict) -> list[str]:
     """The recipe's command line for one run: resumed if it was killed, fresh otherwise."""
-    threads = cfg.threads or max(1, (os.cpu_count() or 1) // max(1, cfg.jobs))
     if (run_dir / "checkpoint.pt").is_file():
         return [*RECIPE, "--resume", str(run_dir), "--no-progress"]
     cmd = [*RECIPE, "--env", cfg.env, "--method", method, "--seed", str(seed),
-           "--d-y", str(wm_cfg["d_y"]), "--d-z", str(wm_cfg["d_z"]), "--threads", str(threads),
-           "--out", str(run_dir), "--no-progress", *shlex.split(cfg.run_args)]
+           "--d-y", str(wm_cfg["d_y"]), "--d-z", str(wm_cfg["d_z"]),
+           "--threads", str(cfg.threads_per_run(cfg.threads)), "--out", str(run_dir),
+           "--no-progress", *shlex.split(cfg.run_args)]
     if method != "scratch":
         cmd += ["--init-from", cfg.base]
     return cmd
 
 
 def run_all(cfg: Config, out: Path) -> dict[str, list[dict]]:
+    """Every (method, seed) run, launched unless finished; their summaries and evaluations."""
     wm_cfg = load_checkpoint(cfg.base)["world_model_config"]
-    todo = [(m, s) for s in cfg.seeds for m in cfg.methods
-            if not (out / f"{m}-s{s}" / "summary.json").is_file()]
+    runs = [Run(f"{m}-s{s}", tuple(run_command(cfg, m, s, out / f"{m}-s{s}", wm_cfg)),
+                str(out / f"{m}-s{s}"), cpus=cfg.cpus_per_run, gpus=cfg.gpus_per_run)
+            for s in cfg.seeds for m in cfg.methods]
     out.mkdir(parents=True, exist_ok=True)
-
-    def launch(job: tuple[str, int]) -> tuple[str, int, int]:
-        method, seed = job
-        run_dir = out / f"{method}-s{seed}"
-        cmd = run_command(cfg, method, seed, run_dir, wm_cfg)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        with open(run_dir / "run.log", "a") as log:
-            log.write("$ " + shlex.join(cmd) + "\n")
-            log.flush()
-            return method, seed, subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT).returncode
-
-    failed = []
-    with ThreadPoolExecutor(max_workers=max(1, cfg.jobs)) as pool, \
-            tqdm(total=len(todo), desc=f"MBAC runs on {cfg.env}", unit="run") as bar:
-        for done in as_completed([pool.submit(launch, job) for job in todo]):
-            method, seed, code = done.result()
-            bar.update(1)
-            if code != 0:
-                failed.append(f"{method}-s{seed} (exit {code}, see {out}/{method}-s{seed}/run.log)")
-    if failed:
-        raise SystemExit("error: runs failed: " + ", ".join(failed))
+    run_sweep(runs, cfg.backend, jobs=cfg.jobs, address=cfg.address,
+              desc=f"MBAC runs on {cfg.env}")
     results: dict[str, list[dict]] = {}
     for method in cfg.methods:
         results[method] = []
@@ -112,7 +103,7 @@ def run_all(cfg: Config, out: Path) -> dict[str, list[dict]]:
     return results
 
 
-def summarise(results: dict[str, list[dict]]) -> dict:
+def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
     scratch = {r["seed"]: r["summary"]["eval_return"] for r in results.get("scratch", [])}
     table = {}
     for method, runs in results.items():
@@ -132,19 +123,31 @@ def summarise(results: dict[str, list[dict]]) -> dict:
             row["beats_scratch"] = [r["summary"]["eval_return"] > scratch[r["seed"]]
                                     for r in runs if r["seed"] in scratch]
         table[method] = row
-    return {"methods": table}
+    finals = {m: [r["summary"]["eval_return"] for r in runs] for m, runs in results.items()}
+    intervals = interval_report(finals, return_curves(results), target=cfg.reach_return,
+                                reps=cfg.bootstrap_reps, seed=cfg.bootstrap_seed)
+    return {"methods": table, "intervals": intervals}
 
 
-def plot(results: dict[str, list[dict]], out: Path, title: str) -> Path:
-    """Returns at the env steps every seed of a method was evaluated at (a run's later evaluation
-    at the same env step, e.g. its final one over more episodes, replaces the earlier)."""
-    curves = {}
-    for method, runs in results.items():
-        by_step = [{row["env_steps"]: row["return_standard"] for row in r["evals"]} for r in runs]
-        steps = sorted(set.intersection(*(set(d) for d in by_step)))
+def return_curves(results: dict[str, list[dict]]) -> dict[str, list[dict[int, float]]]:
+    """Per method every run's ``{env steps: return}`` (a later evaluation at the same env step,
+    e.g. the final one over more episodes, replaces the earlier)."""
+    return {m: [{row["env_steps"]: row["return_standard"] for row in r["evals"]} for r in runs]
+            for m, runs in results.items()}
+
+
+def plot(results: dict[str, list[dict]], summary: dict, out: Path, title: str) -> None:
+    """Returns at the env steps every seed of a method was evaluated at: mean and min-max
+    (``returns.png``), IQM and its interval (``returns_iqm.png``)."""
+    intervals, curves = summary["intervals"], {}
+    for method, by_step in return_curves(results).items():
+        steps = intervals["curves"][method]["steps"]
         curves[method] = (steps, [[d[x] for x in steps] for d in by_step])
-    return plot_seed_bands({"evaluation return (standard episode)": curves}, out,
-                           x_label="env steps", title=title)
+    plot_seed_bands({"evaluation return (standard episode)": curves}, out / "returns.png",
+                    x_label="env steps", title=title)
+    plot_iqm_bands(intervals["curves"], out / "returns_iqm.png", x_label="env steps",
+                   y_label="evaluation return (standard episode)", title=title,
+                   confidence=intervals["bootstrap"]["confidence"])
 
 
 def markdown(summary: dict, cfg: Config) -> str:
@@ -161,7 +164,8 @@ def markdown(summary: dict, cfg: Config) -> str:
                      f"{row['env_steps']} | {row['updates']} | {row['initial_phase_ended_at']} | "
                      f"{'-' if wins is None else f'{sum(wins)} of {len(wins)}'} |")
     lines += ["", "Initial phase -1: it never ended. Returns: deterministic policy on the standard "
-              "1000-env-step episode."]
+              "1000-env-step episode.", "", "## Interval estimates", "",
+              *interval_markdown(summary["intervals"], score="return", step="env steps")]
     return "\n".join(lines) + "\n"
 
 
@@ -171,11 +175,12 @@ def main(cfg: Config) -> dict:
     unknown = set(cfg.methods) - set(METHODS)
     if unknown:
         raise SystemExit(f"error: unknown methods {sorted(unknown)}; choose from {list(METHODS)}")
+    check_backend(cfg.backend)
     out = Path(cfg.out or f"runs/compare-mbac-{cfg.env}")
     results = run_all(cfg, out)
-    summary = summarise(results)
+    summary = summarise(results, cfg)
     write_comparison(out, summary, markdown(summary, cfg))
-    plot(results, out / "returns.png", f"{cfg.env}: MBAC evaluation return")
+    plot(results, summary, out, f"{cfg.env}: MBAC evaluation return")
     return summary
 
 
