@@ -157,9 +157,11 @@ def given_flags(cls: type, argv: Sequence[str]) -> dict[str, Any]:
 
 def config_from_dict(cls: type[T], values: dict) -> T:
     """Rebuild a config saved with ``dataclasses.asdict`` (lists back to tuples); a saved key the
-    class no longer has, or a field the saved config lacks, raises ``ValueError`` naming it."""
+    class no longer has, or a field the saved config lacks, raises ``ValueError`` naming it
+    (except the fields in the class' ``ADDED_FIELDS``, added since: they take their defaults)."""
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown, missing = sorted(set(values) - names), sorted(names - set(values))
+    added = set(getattr(cls, "ADDED_FIELDS", ()))
+    unknown, missing = sorted(set(values) - names), sorted(names - set(values) - added)
     if unknown or missing:
         raise ValueError(f"saved config does not match {cls.__name__}: unknown fields {unknown}, "
                          f"missing fields {missing}")

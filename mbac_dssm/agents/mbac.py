@@ -9,10 +9,10 @@ policy). Its methods are the lines of Algorithm 1; a recipe strings them togethe
     agent.collect_warmup()                          # random warm-up data
     while agent.updates < cfg.warmup_updates:       # world-model warm-up
         agent.update(train_agent=False)
-    for trajectory in agent.collector():            # lines 4-5: act in the real env
-        while agent.cycle_updates < cfg.collect_every:  # lines 6-11: learn
+    for trajectories in agent.collector():          # lines 4-5: act in the real env
+        while agent.cycle_updates < agent.updates_per_cycle:  # lines 6-11: learn
             agent.update(train_agent=True)
-        agent.add_trajectory(trajectory)
+        agent.add_trajectories(trajectories)        # one per worker (--collect-workers)
 
 Every value it uses is a field of :class:`MBACConfig`; ``checkpoint.pt`` and ``config.json``
 carry the config, and :meth:`MBACAgent.resume` rebuilds a run from its folder alone.
@@ -24,11 +24,11 @@ import json
 import shutil
 import time
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import DeviceCastTransform, TransformedEnv
+from torchrl.envs import DeviceCastTransform, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
@@ -45,7 +45,7 @@ from mbac_dssm.agents.world_model_training import (WorldModelTrainingConfig,
 from mbac_dssm.cli import ConfigError, config_from_dict
 from mbac_dssm.data import (DataError, dump_replay, episode_to_steps, load_replay,
                             make_replay_buffer, obs_key_for, replay_loader)
-from mbac_dssm.envs import get_task, make_env, standard_episode_steps
+from mbac_dssm.envs import get_task, make_env, make_parallel_env, standard_episode_steps
 from mbac_dssm.envs.policies import UniformRandomPolicy
 from mbac_dssm.evaluation.rollouts import evaluate_policy
 from mbac_dssm.modules.agent import LatentAgent
@@ -85,11 +85,20 @@ class MBACConfig(WorldModelTrainingConfig):
     """decisions per collected trajectory (Table B.3: 200)"""
     collect_every: int = 100
     """updates between collected trajectories (Table B.3: 200)"""
+    collect_workers: int = 1
+    """envs that collect in parallel, each in its own process (a TorchRL ParallelEnv; worker i
+    seeded seed + 10000 i): a collect cycle gathers one trajectory per worker after
+    collect_every updates per worker, so updates per collected decision stay collect_every /
+    traj_len; evaluation plays that many episodes at once too (1: one env, as before)"""
     init_steps: int = 10_000
     """decisions of uniform-random warm-up data (Table B.3: 4000; §5.2: 50 x 200)"""
     warmup_reset: Literal["random", "swingup"] = "random"
     """start state of the warm-up trajectories: random (uniform angle and velocity, the data
     collection of §4.1.2) or swingup (DMC's start); the agent always acts from DMC's start"""
+    collect_reset: Literal["swingup", "random"] = "swingup"
+    """start state of the agent's training trajectories: swingup (DMC's start, as published
+    agents train) or random (uniform angle and velocity, as the warm-up data: the agent also
+    starts near the top and with speed); evaluation always starts from DMC's start"""
     warmup_updates: int = 1500
     """world-model-only updates before the actor-critic starts (Table B.3: 40000)"""
     buffer_size: int = 150_000
@@ -144,12 +153,20 @@ class MBACConfig(WorldModelTrainingConfig):
     swing-up starts at a uniformly random angle, so a few episodes are noisy)"""
     checkpoint_every: int = 1000
     """updates between checkpoints"""
+    log_every: int = 50
+    """updates between logged training rows"""
     fisher_batches: int = 4
     """replayed batches for the final Fisher of ψ (what a later transfer from this run uses)"""
+
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = (*WorldModelTrainingConfig.ADDED_FIELDS,
+                                               "log_every", "collect_workers",
+                                               "collect_reset")
 
     def __post_init__(self):
         if self.out is None:
             self.out = f"runs/mbac-{self.env}-{self.method}-s{self.seed}"
+        if not self.run_name:
+            self.run_name = Path(self.out).name
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
         r = super().ranges()
@@ -189,7 +206,8 @@ class MBACAgent:
     actor, critic), ``model_trainer``, ``ac_trainer``, ``imagined`` (the imagined TorchRL env),
     ``replay`` (TorchRL replay buffer on disk) and ``loader`` (its ``[B, T]`` windows),
     ``policy`` / ``explore_policy`` (filter + actor, deterministic / with noise) and
-    ``acting_env`` (the real env carrying the filter's state).
+    ``acting_env`` (the real env carrying the filter's state; with ``collect_workers`` N, a
+    ParallelEnv of N, and ``eval_envs`` N evaluation envs beside the one ``eval_env``).
     """
 
     def __init__(self, cfg: MBACConfig):
@@ -197,7 +215,7 @@ class MBACAgent:
         self.out = Path(cfg.out)
         spec = get_task(cfg.env)
         self.obs_key = obs_key_for(spec.pixels)
-        self.env = self._make_env(cfg.seed, cfg.traj_len)
+        self.env = self._make_env(cfg.seed, cfg.traj_len, reset_mode=cfg.collect_reset)
         self.warmup_env = self._make_env(cfg.seed + 500, cfg.traj_len,
                                          reset_mode=cfg.warmup_reset)
         self.eval_len = standard_episode_steps(cfg.action_repeat)
@@ -235,12 +253,17 @@ class MBACAgent:
         noise = (AdditiveGaussianModule(action_spec, sigma_init=cfg.expl_noise,
                                         sigma_end=cfg.expl_noise, annealing_num_steps=1)
                  if cfg.expl_noise > 0 else None)
-        self.acting_env = acting_env(self._on_model_device(self.env), self.world_model)
+        # with collect_workers > 1: worker processes (ParallelEnvs) for collection and evaluation
+        self._workers: dict[str, ParallelEnv] = {}
+        self.acting_env = acting_env(self._on_model_device(self._collect_env()), self.world_model)
         self.explore_policy = acting_policy(self.world_model, self.agent.actor, self.obs_key,
                                             noise)
         self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
         self.eval_env = acting_env(self._on_model_device(
             self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)
+        self.eval_envs = self.eval_env if cfg.collect_workers == 1 else acting_env(
+            self._on_model_device(self._make_workers("eval", cfg.seed + 1000, self.eval_len)),
+            self.world_model)
         self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
         self.replay = make_replay_buffer(self._scratch(), cfg.buffer_size, cfg.seq_len)
         self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
@@ -248,10 +271,54 @@ class MBACAgent:
                          "collected_at": 0}
         self.evals: list[dict] = []
         self.history: list[dict] = []
+        self.logger_state: dict | None = None
+        """the recipe's logger as the checkpoint this run resumed from left it (None: a fresh
+        run); the recipe saves it with :meth:`save`'s ``extra``"""
 
     def _make_env(self, seed: int, steps: int, **kwargs):
         return make_env(self.cfg.env, action_repeat=self.cfg.action_repeat, max_steps=steps,
                         seed=seed, **kwargs)
+
+    def _collect_env(self):
+        """What the collector steps: ``self.env``, or ``collect_workers`` envs in their own
+        processes."""
+        if self.cfg.collect_workers == 1:
+            return self.env
+        return self._make_workers("collect", self.cfg.seed, self.cfg.traj_len,
+                                  reset_mode=self.cfg.collect_reset)
+
+    def _make_workers(self, name: str, seed: int, steps: int, **variant) -> ParallelEnv:
+        """``collect_workers`` envs as one TorchRL ParallelEnv, worker i seeded
+        ``seed + i * WORKER_SEED_STRIDE`` (:func:`~mbac_dssm.envs.make_parallel_env`).
+
+        :func:`acting_env` wraps the batch, not each worker, so the filter's state (the primer's
+        keys and ``is_init``) stays in this process with the policy, which filters and acts for
+        all N observations in one call; a worker only simulates and renders. (TorchRL's
+        ``MultiSyncCollector`` would instead run a copy of the world model and actor in every
+        worker, each on one observation, with weights to send after every update.)
+        """
+        env = make_parallel_env(self.cfg.env, self.cfg.collect_workers, seed=seed,
+                                action_repeat=self.cfg.action_repeat, max_steps=steps,
+                                **variant)
+        self._workers[name] = env
+        return env
+
+    def _start_workers(self, name: str) -> None:
+        """Start the worker processes of ``name`` (``collect``, ``eval``) unless they run: here
+        rather than at their first reset, where TorchRL would set this process's torch threads
+        to (threads - workers); the updates keep ``--threads``."""
+        env = self._workers.get(name)
+        if env is not None and env.is_closed:
+            env.configure_parallel(num_threads=torch.get_num_threads())
+            env.start()
+
+    def close(self) -> None:
+        """Close every env and stop the worker processes (the agent acts no more after this);
+        torch's thread count stays (TorchRL raises it when a ParallelEnv closes)."""
+        threads = torch.get_num_threads()
+        for env in (self.acting_env, self.eval_envs, self.eval_env, self.warmup_env, self.env):
+            env.close(raise_if_closed=False)
+        torch.set_num_threads(threads)
 
     def _value_range(self) -> tuple[float, float] | None:
         """``[0, r_max / (1 − γ)]`` with ``value_bound`` (rewards lie in ``[0, action repeat]``
@@ -306,12 +373,16 @@ class MBACAgent:
 
     def collector(self):
         """TorchRL's :class:`~torchrl.collectors.Collector`: one ``traj_len`` trajectory of the
-        exploring policy per iteration (lines 4-5), from DMC's start state."""
+        exploring policy per iteration (lines 4-5), from DMC's start state; with
+        ``collect_workers`` N, a ``[N, traj_len]`` batch, one trajectory per worker. Shut it
+        down with ``close_env=False``: the envs stay the agent's (:meth:`close`)."""
         from torchrl.collectors import Collector
 
+        self._start_workers("collect")
         rng = self.rng_state()  # building it draws nothing: a resumed run continues the same
         collector = Collector(self.acting_env, self.explore_policy,
-                              frames_per_batch=self.cfg.traj_len, total_frames=-1,
+                              frames_per_batch=self.cfg.traj_len * self.cfg.collect_workers,
+                              total_frames=-1,
                               reset_at_each_iter=True, exploration_type=ExplorationType.RANDOM,
                               env_device=self.acting_env.device, policy_device=self.cfg.device,
                               storing_device="cpu")
@@ -325,6 +396,18 @@ class MBACAgent:
         self.counters["episodes"] += 1
         self.counters["decisions"] += rollout.shape[0]
         self.counters["collected_at"] = self.updates
+
+    def add_trajectories(self, rollouts: TensorDictBase) -> None:
+        """Store a collect cycle's trajectories: one ``[traj_len]`` rollout, or the
+        ``[N, traj_len]`` batch of N workers (worker by worker, each its own episode)."""
+        for rollout in (rollouts.unbind(0) if rollouts.ndim > 1 else (rollouts,)):
+            self.add_trajectory(rollout)
+
+    @property
+    def updates_per_cycle(self) -> int:
+        """Updates of a collect cycle: ``collect_every`` per trajectory it collects (one per
+        worker), so that updates per collected decision stay ``collect_every / traj_len``."""
+        return self.cfg.collect_every * self.cfg.collect_workers
 
     @property
     def cycle_updates(self) -> int:
@@ -353,12 +436,13 @@ class MBACAgent:
 
     def evaluate(self, episodes: int | None = None) -> dict:
         """Deterministic episodes from DMC's start: the training length and the standard
-        1000-control-step episode."""
+        1000-control-step episode (``collect_workers`` of them at once)."""
         cfg = self.cfg
         episodes = episodes or cfg.eval_episodes
-        short = evaluate_policy(self.eval_env, self.policy, episodes=episodes,
+        self._start_workers("eval")
+        short = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
                                 max_steps=cfg.traj_len)
-        standard = evaluate_policy(self.eval_env, self.policy, episodes=episodes,
+        standard = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
                                    max_steps=self.eval_len)
         row = {"env_steps": self.env_steps, "updates": self.updates,
                "return_train_len": short["mean"], "return_standard": standard["mean"],
@@ -369,8 +453,9 @@ class MBACAgent:
     def evaluate_random(self, episodes: int) -> dict:
         """The uniform-random policy on the same evaluation env (the floor to beat)."""
         policy = UniformRandomPolicy(self.env.action_spec, seed=self.cfg.seed + 7)
-        return evaluate_policy(self.eval_env, policy, episodes=episodes, max_steps=self.eval_len,
-                               deterministic=False)
+        self._start_workers("eval")
+        return evaluate_policy(self.eval_envs, policy, episodes=episodes,
+                               max_steps=self.eval_len, deterministic=False)
 
     def transfer_payload(self) -> dict:
         """ψ* and the Fisher on replayed windows: what a later ``pt`` / ``bu`` run reads."""
@@ -394,17 +479,31 @@ class MBACAgent:
         return {"env": sim(self.env), "warmup_env": sim(self.warmup_env),
                 "eval_env": sim(self.eval_env)}
 
+    def _start_rngs(self) -> dict:
+        """The envs' start-state RNGs: the simulators' here and, with ``collect_workers`` > 1,
+        each running worker process's (``collect_worker<i>``, ``eval_worker<i>``; workers not
+        started yet have drawn nothing)."""
+        rngs = {k: s.task.random for k, s in self._sims().items()}
+        for name, env in self._workers.items():
+            if not env.is_closed:
+                rngs.update({f"{name}_worker{i}": _WorkerRNG(env, i)
+                             for i in range(env.num_workers)})
+        return rngs
+
     def rng_state(self) -> dict:
         """Every random generator a run draws from: torch's, NumPy's and Python's, the envs'
         start-state RNGs and the random warm-up policy's generator."""
         return {**global_rng_state(),
-                "envs": {k: numpy_rng_state(s.task.random) for k, s in self._sims().items()},
+                "envs": {k: numpy_rng_state(rng) for k, rng in self._start_rngs().items()},
                 "random_policy": self.random_policy.generator.get_state()}
 
     def set_rng_state(self, state: dict) -> None:
         set_global_rng_state(state)
-        for k, sim in self._sims().items():
-            set_numpy_rng_state(sim.task.random, state["envs"][k])
+        for name in self._workers:
+            if f"{name}_worker0" in state["envs"]:
+                self._start_workers(name)
+        for k, rng in self._start_rngs().items():
+            set_numpy_rng_state(rng, state["envs"][k])
         self.random_policy.generator.set_state(state["random_policy"])
 
     def state_dict(self) -> dict:
@@ -425,6 +524,7 @@ class MBACAgent:
         self.model_trainer.load_state_dict(state["model_trainer"])
         self.counters.update(state["counters"])
         self.evals, self.history = list(state["evals"]), list(state["history"])
+        self.logger_state = dict(state.get("logger", {}))
         self.set_rng_state(state["rng"])
 
     def save(self, extra: dict | None = None) -> Path:
@@ -481,6 +581,21 @@ class MBACAgent:
             raise CheckpointError(f"cannot resume {folder}: {error}") from None
         agent._clean(keep=replay["folder"])
         return agent
+
+
+class _WorkerRNG:
+    """The start-state RNG of worker ``index`` of a ParallelEnv, read and set in the worker's
+    process through TorchRL's dispatch of calls to it (``env[index].sim.task.random``), with
+    the ``get_state`` / ``set_state`` of the NumPy ``RandomState`` it is."""
+
+    def __init__(self, env: ParallelEnv, index: int):
+        self.env, self.index = env, index
+
+    def get_state(self) -> tuple:
+        return self.env[self.index].sim.task.random.get_state()[0]
+
+    def set_state(self, state: tuple) -> None:
+        self.env[self.index].sim.task.random.set_state(state)
 
 
 class Clock:

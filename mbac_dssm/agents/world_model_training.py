@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, ClassVar, Literal, NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -112,9 +112,17 @@ class WorldModelTrainingConfig:
     seq_len: int = 32
     """steps per window T"""
     logger: Literal["csv", "tensorboard", "wandb"] = "csv"
-    """TorchRL logger"""
+    """TorchRL logger (docs/recipes.md, "Logging")"""
+    project: str = ""
+    """the sweep the run belongs to: the W&B project (empty: mbac-dssm); for csv / tensorboard a
+    folder gathering the sweep's runs as <project>/<run-name>/ (empty: each run's <out>/logs/)"""
+    run_name: str | None = None
+    """the run's name in the logger (default: the run folder's name)"""
     progress: bool = True
     """show tqdm progress bars"""
+
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name")
+    """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
         """The fields that may be 0 (``non_negative``), must be above 0 (``positive``), or lie

@@ -8,6 +8,7 @@
 """
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import torch
@@ -17,8 +18,13 @@ from mbac_dssm.envs.tasks import (ENV_NAMES, IMAGE_SIZES, STANDARD_EPISODE_ENV_S
 from mbac_dssm.envs.torchrl_env import PartialObservationDMCEnv
 
 __all__ = ["ENV_NAMES", "IMAGE_SIZES", "STANDARD_EPISODE_ENV_STEPS", "TASKS", "TaskSpec",
-           "PartialObservationDMCEnv", "make_env", "get_task", "standard_episode_steps",
-           "GYM_IDS"]
+           "PartialObservationDMCEnv", "make_env", "make_parallel_env", "get_task",
+           "standard_episode_steps", "WORKER_SEED_STRIDE", "GYM_IDS"]
+
+WORKER_SEED_STRIDE = 10_000
+"""seed offset between the workers of :func:`make_parallel_env`: worker i is seeded
+``seed + i * WORKER_SEED_STRIDE``, far enough apart that runs with nearby seeds (0, 1, 2 of a
+comparison) never share a worker's start states"""
 
 
 def standard_episode_steps(action_repeat: int) -> int:
@@ -63,6 +69,41 @@ def make_env(name: str, *, image_size: int = 32, action_repeat: int | None = Non
     return PartialObservationDMCEnv(spec, image_size=image_size, action_repeat=action_repeat,
                                     max_steps=max_steps, seed=seed, options=options,
                                     device=device)
+
+
+def make_parallel_env(name: str, workers: int, *, seed: int, **kwargs: Any):
+    """``workers`` envs of :func:`make_env` as one TorchRL
+    :class:`~torchrl.envs.ParallelEnv` (batch size ``[workers]``, each env in its own process).
+
+    Worker ``i`` is seeded ``seed + i * WORKER_SEED_STRIDE``, so worker 0 draws the start
+    states of ``make_env(name, seed=seed, ...)`` and the others their own. The workers fork
+    from a multiprocessing ``forkserver`` that imported this package once: a worker starts in
+    about a second rather than importing torch, TorchRL and MuJoCo anew (``spawn``), and
+    inherits none of this process's threads, GL contexts or CUDA state (``fork``).
+
+    Args:
+        name: one of :data:`ENV_NAMES`.
+        workers: number of envs (processes).
+        seed: worker 0's seed.
+        **kwargs: :func:`make_env`'s other arguments (``action_repeat``, ``max_steps``, a
+            variant such as ``reset_mode``), the same for every worker.
+
+    Example:
+        >>> env = make_parallel_env("pendulum-state", 2, seed=0, max_steps=5)
+        >>> env.rollout(5)["observation"].shape
+        torch.Size([2, 5, 2])
+        >>> env.close()
+    """
+    import multiprocessing
+
+    from torchrl.envs import ParallelEnv
+
+    get_task(name)  # an unknown name fails here, not in a worker process
+    makers = [functools.partial(make_env, name, seed=seed + i * WORKER_SEED_STRIDE, **kwargs)
+              for i in range(workers)]
+    multiprocessing.get_context("forkserver").set_forkserver_preload([__name__])
+    return ParallelEnv(workers, makers, mp_start_method="forkserver",
+                       daemon=True)  # daemons: never outlive this process
 
 
 from mbac_dssm.envs.gym_env import GYM_IDS, register_gym_envs  # noqa: E402

@@ -13,28 +13,47 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 @torch.no_grad()
 def evaluate_policy(env: EnvBase, policy, *, episodes: int, max_steps: int,
                     deterministic: bool = True) -> dict:
-    """Mean and spread of the undiscounted return over ``episodes`` episodes of ``max_steps``."""
+    """Mean and spread of the undiscounted return over ``episodes`` episodes of ``max_steps``.
+
+    ``env`` is one env (episodes one after another) or a batch of B envs (a TorchRL
+    ``ParallelEnv`` / ``SerialEnv``): then each rollout plays B episodes at once, one per env,
+    ``ceil(episodes / B)`` rollouts in all, and the first ``episodes`` returns count (rollout
+    by rollout, env by env). Every env draws its starts from its own seeded RNG, so the returns
+    follow the same start-state distribution as one env's.
+
+    Example:
+        >>> from mbac_dssm.envs import make_parallel_env
+        >>> from mbac_dssm.envs.policies import UniformRandomPolicy
+        >>> env = make_parallel_env("pendulum-state", 2, seed=0, max_steps=10)
+        >>> out = evaluate_policy(env, UniformRandomPolicy(env.action_spec[0], seed=0),
+        ...                       episodes=3, max_steps=10, deterministic=False)
+        >>> len(out["returns"])
+        3
+        >>> env.close()
+    """
     returns = []
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):
-        for _ in range(episodes):
+        while len(returns) < episodes:
             td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
-            returns.append(float(td["next", "reward"].sum().cpu()))
+            reward = td["next", "reward"]  # [*batch, max_steps, 1]
+            for episode in reward.reshape(-1, *reward.shape[-2:]):  # one env: a batch of one
+                returns.append(float(episode.sum().cpu()))
+    returns = returns[:episodes]
     return {"mean": float(np.mean(returns)), "std": float(np.std(returns)),
             "returns": returns}
 
 
 @torch.no_grad()
-def rollout_video(env: EnvBase, policy, world_model, obs_key: str, out: str | Path, *,
-                  max_steps: int, fps: int = 20, reward_scale: float = 1.0) -> Path:
-    """A GIF of one deterministic episode: real frame | the model's reconstruction of ``z``.
+def rollout_frames(env: EnvBase, policy, world_model, obs_key: str, *, max_steps: int,
+                   reward_scale: float = 1.0) -> np.ndarray:
+    """One deterministic episode as ``[T, H, W, 3]`` uint8 frames: real frame | the model's
+    reconstruction of ``z``.
 
     State tasks are drawn as a stick figure of the observed and reconstructed pendulum (or
     pole) from their cos / sin entries. A green bar at the bottom shows the step's reward
     divided by ``reward_scale`` (the largest reward of a decision, e.g. the action repeat).
     """
-    import imageio
-
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
     recon = world_model.decode(td["z"].to(next(world_model.parameters()).device)).float().cpu()
@@ -51,11 +70,24 @@ def rollout_video(env: EnvBase, policy, world_model, obs_key: str, out: str | Pa
     frames = np.concatenate([real, gap, fake], axis=2)
     frames = frames.repeat(scale, axis=1).repeat(scale, axis=2)
     rewards = td["next", "reward"].squeeze(-1).numpy() / reward_scale
-    frames = [_reward_bar(f, r) for f, r in zip(frames, rewards)]
+    return np.stack([_reward_bar(f, r) for f, r in zip(frames, rewards)])
+
+
+def write_gif(frames: np.ndarray, out: str | Path, fps: int = 20) -> Path:
+    """``[T, H, W, 3]`` uint8 frames as a looping GIF at ``out``."""
+    import imageio
+
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(out, frames, duration=1000 / fps, loop=0)
+    imageio.mimsave(out, list(frames), duration=1000 / fps, loop=0)
     return out
+
+
+def rollout_video(env: EnvBase, policy, world_model, obs_key: str, out: str | Path, *,
+                  max_steps: int, fps: int = 20, reward_scale: float = 1.0) -> Path:
+    """A GIF of :func:`rollout_frames` at ``out``."""
+    return write_gif(rollout_frames(env, policy, world_model, obs_key, max_steps=max_steps,
+                                    reward_scale=reward_scale), out, fps)
 
 
 def _stick(obs: np.ndarray, size: int = 96) -> np.ndarray:

@@ -23,7 +23,8 @@ class ImaginedActorCriticLoss(LossModule):
     back-propagating through the learnt dynamics; the critic regresses on them.
 
     Returns ``loss_actor``, ``loss_value`` and detached ``imagined_reward`` (mean per step),
-    ``lambda_return``, ``state_value``, ``entropy`` and ``action_scale``.
+    ``lambda_return``, ``state_value``, ``entropy``, ``action_scale`` and ``action_loc`` (the mean
+    ``|loc|`` before the tanh: above ~3 the policy saturates and its gradient vanishes).
 
     With ``fast_imagination`` (default) and an env that offers ``fast_rollout`` (as
     :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv` does), the H steps are rolled
@@ -75,6 +76,7 @@ class ImaginedActorCriticLoss(LossModule):
             value: the critic's output.
             log_prob: the actor's log-probability of its sampled action.
             action_scale: the actor's scale, reported as ``action_scale``.
+            action_loc: the actor's location before squashing, reported as mean ``|loc|``.
             done, terminated: flags of the imagined steps (never set).
         """
 
@@ -83,6 +85,7 @@ class ImaginedActorCriticLoss(LossModule):
         reward: NestedKey = "reward"
         log_prob: NestedKey = "action_log_prob"
         action_scale: NestedKey = "scale"
+        action_loc: NestedKey = "loc"
         value: NestedKey = "state_value"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -190,6 +193,7 @@ class ImaginedActorCriticLoss(LossModule):
             "entropy": entropy.detach(),
             "return_range": self.return_range.clone(),
             "action_scale": _mean_or_nan(traj.get(self.tensor_keys.action_scale, None)),
+            "action_loc": _mean_or_nan(_abs_or_none(traj.get(self.tensor_keys.action_loc, None))),
         }, batch_size=[])
 
 
@@ -197,6 +201,10 @@ def _percentile_range(x: torch.Tensor) -> torch.Tensor:
     """``P95 − P5`` of ``x``'s entries (DreamerV3's return scale)."""
     q = torch.quantile(x.detach().flatten().float(), torch.tensor([0.05, 0.95], device=x.device))
     return q[1] - q[0]
+
+
+def _abs_or_none(x: torch.Tensor | None) -> torch.Tensor | None:
+    return None if x is None else x.abs()
 
 
 def _mean_or_nan(x: torch.Tensor | None) -> torch.Tensor:

@@ -7,8 +7,9 @@
    decoder learn (and optionally ``--agent-from`` the state agent's actor and critic).
 
 Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/state`` and
-``<out>/pixels``. A finished stage (its ``summary.json``) is reused and a killed one resumed
-when the command is repeated::
+``<out>/pixels``, logged as the runs ``<name>-state`` and ``<name>-pixels`` (``<name>``: a
+``--run-name`` in ``--stage-args``, else ``<out>``'s folder name). A finished stage (its
+``summary.json``) is reused and a killed one resumed when the command is repeated::
 
     python recipes/curriculum_mbac.py --out runs/curriculum
     python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 25 --pixel-minutes 30
@@ -75,15 +76,17 @@ def main(cfg: Config) -> dict:
     out = Path(cfg.out)
     common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress,
                   **given_flags(MBACConfig, shlex.split(cfg.stage_args)))
+    name = common.pop("run_name", None) or out.name  # the stages log as <name>-state, -pixels
     # 1. the base task: raw-state pendulum
     state = stage(out / "state", env="pendulum-state", env_steps=cfg.state_env_steps,
-                  minutes=cfg.state_minutes, **common)
+                  minutes=cfg.state_minutes, run_name=f"{name}-state", **common)
     base = str(out / "state" / "checkpoint.pt")
     # 2. the target task: pixel pendulum, ψ (and the constraint) from the base
     pixels = stage(out / "pixels", env="pendulum-pixels", method=cfg.method, init_from=base,
                    agent_from=base if cfg.agent_from_base else None,
                    agent_from_reward=cfg.agent_from_base,
-                   env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes, **common)
+                   env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes,
+                   run_name=f"{name}-pixels", **common)
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
         "random_return": pixels["random_return"], "state_base_return": state["eval_return"],

@@ -9,7 +9,8 @@ and the actor-critic in imagined rollouts (Table B.3's loop)::
     python recipes/pixel_pendulum_mbac.py --resume runs/mbac          # continue a killed run
     python recipes/pixel_pendulum_mbac.py --env pendulum-state --print-config
 
-The run folder gets ``logs/`` (TorchRL logger), ``checkpoint.pt`` and ``config.json``
+The run folder gets ``logs/`` (TorchRL logger, :mod:`mbac_dssm.recipes.logs`; the rollout video
+is logged there too), ``checkpoint.pt`` and ``config.json``
 (everything to resume), ``replay-<decisions>/`` (the replay snapshot the checkpoint names;
 ``.replay-live/`` is scratch), ``eval.json``,
 ``summary.json``, ``rewards.png``, ``world_model_curves.png`` and ``rollout.gif`` (real frames
@@ -29,8 +30,9 @@ from mbac_dssm.agents.checkpoint import claim_run_folder
 from mbac_dssm.agents.mbac import Clock, MBACAgent, MBACConfig, summary_of
 from mbac_dssm.agents.presets import mbac_defaults
 from mbac_dssm.evaluation.plots import plot_curves
-from mbac_dssm.evaluation.rollouts import rollout_video
+from mbac_dssm.evaluation.rollouts import rollout_frames, write_gif
 from mbac_dssm.recipes.command import ResumeRun, run_command
+from mbac_dssm.recipes.logs import log_video, logger_state, make_logger
 
 
 Config = MBACConfig
@@ -63,9 +65,7 @@ def main(cfg: MBACConfig | Resume) -> dict:
     cfg = agent.cfg
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    from torchrl.record.loggers import get_logger
-
-    logger = get_logger(cfg.logger, logger_name=str(agent.out), experiment_name="logs")
+    logger = make_logger(cfg, agent.out, agent.logger_state)  # a resumed one: as checkpointed
     clock = Clock(agent.counters["wall_s"])
     progress = Progress(agent, logger, clock)
 
@@ -81,19 +81,22 @@ def main(cfg: MBACConfig | Resume) -> dict:
     collector = agent.collector()
     trajectories = iter(collector)
     while agent.env_steps < cfg.env_steps and not progress.out_of_time():  # line 12
-        while agent.cycle_updates < cfg.collect_every:  # lines 6-11: model, policy, critic
+        while agent.cycle_updates < agent.updates_per_cycle:  # lines 6-11: model, policy, critic
             progress.updated(agent.update(train_agent=True))
-        agent.add_trajectory(next(trajectories))  # lines 4-5: act in the real env, store
+        agent.add_trajectories(next(trajectories))  # lines 4-5: act (one env per worker), store
         progress.collected()
-    collector.shutdown()
+    collector.shutdown(close_env=False)  # the agent's envs: the final evaluation uses them
     progress.close()
-    return finish(agent, logger, clock)
+    summary = finish(agent, logger, clock)
+    agent.close()  # the worker processes of --collect-workers end here
+    logger.shutdown()
+    return summary
 
 
 class Progress:
-    """The run's bar (real budget: env steps, and minutes when capped), logged rows every 50
-    updates, evaluations every ``eval_every`` env steps, checkpoints every ``checkpoint_every``
-    updates."""
+    """The run's bar (real budget: env steps, and minutes when capped), logged rows every
+    ``log_every`` updates, evaluations every ``eval_every`` env steps, checkpoints (with the
+    logger's state) every ``checkpoint_every`` updates."""
 
     def __init__(self, agent: MBACAgent, logger, clock: Clock):
         self.agent, self.logger, self.clock = agent, logger, clock
@@ -111,7 +114,7 @@ class Progress:
     def updated(self, logs: dict) -> None:
         agent, cfg = self.agent, self.agent.cfg
         n = agent.updates
-        if n % 50 == 0 or n == 1:
+        if n % cfg.log_every == 0 or n == 1:
             row = {"update": n, "env_steps": agent.env_steps, "wall_s": self.clock(), **logs}
             agent.history.append(row)
             for k, v in row.items():
@@ -128,7 +131,7 @@ class Progress:
         agent = self.agent
         if self.saved_at != (agent.updates, agent.env_steps):
             agent.counters["wall_s"] = self.clock()
-            agent.save()
+            agent.save({"logger": logger_state(self.logger)})
             self.saved_at = (agent.updates, agent.env_steps)
 
     def collected(self) -> None:
@@ -167,7 +170,7 @@ def finish(agent: MBACAgent, logger, clock: Clock) -> dict:
     agent.counters["wall_s"] = clock()
     final = agent.evaluate(cfg.final_episodes)
     random = agent.evaluate_random(cfg.final_episodes)
-    agent.save(agent.transfer_payload())
+    agent.save({**agent.transfer_payload(), "logger": logger_state(logger)})
     summary = summary_of(agent, final, random)
     (agent.out / "summary.json").write_text(json.dumps(summary, indent=2))
     (agent.out / "eval.json").write_text(json.dumps(agent.evals, indent=2))
@@ -177,9 +180,10 @@ def finish(agent: MBACAgent, logger, clock: Clock) -> dict:
     plot_curves(agent.history, ["rec", "kl_z", "lambda_rec", "reward_mse", "lambda_return",
                                 "loss_value"], agent.out / "world_model_curves.png",
                 title=f"{cfg.env} {cfg.method}: training", log_keys=("lambda_rec",))
-    rollout_video(agent.eval_env, agent.policy, agent.world_model, agent.obs_key,
-                  agent.out / "rollout.gif", max_steps=min(agent.eval_len, 150),
-                  reward_scale=cfg.action_repeat)
+    frames = rollout_frames(agent.eval_env, agent.policy, agent.world_model, agent.obs_key,
+                            max_steps=min(agent.eval_len, 150), reward_scale=cfg.action_repeat)
+    write_gif(frames, agent.out / "rollout.gif")
+    log_video(logger, "eval/rollout", frames, step=agent.env_steps)
     return summary
 
 

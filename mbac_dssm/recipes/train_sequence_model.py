@@ -7,9 +7,10 @@ Algorithm 2 of the thesis, top to bottom::
         --init-from runs/pend/checkpoint.pt --method bu --out runs/cart-bu
     python recipes/train_sequence_model.py --resume runs/pend --updates 40000   # continue
 
-Writes into ``--out``: ``logs/`` (TorchRL logger), ``history.json``, ``checkpoint.pt`` (model,
-optimiser, REWO / curriculum state, config; with ψ* and the Fisher once training ends),
-``summary.json`` and pictures (training curves, truth / filtered / predicted, latent manifold).
+Writes into ``--out``: ``logs/`` (TorchRL logger, :mod:`mbac_dssm.recipes.logs`),
+``history.json``, ``checkpoint.pt`` (model, optimiser, REWO / curriculum state, config, the
+logger's state; with ψ* and the Fisher once training ends), ``summary.json`` and pictures
+(training curves, truth / filtered / predicted, latent manifold).
 """
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ from mbac_dssm.data import SequenceDataset, collect_dataset
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.report import heldout_elbo, sequence_model_report
 from mbac_dssm.recipes.command import ResumeRun, run_command
+from mbac_dssm.recipes.logs import logger_state, make_logger
 
 MSE_HORIZON = 30
 """open-loop steps of the MSE-30 metric (§4.2.2)"""
@@ -67,6 +69,8 @@ class Config(WorldModelTrainingConfig):
     def __post_init__(self):
         if self.out is None:
             self.out = f"runs/seq-{self.env}-{self.method}-s{self.seed}"
+        if not self.run_name:
+            self.run_name = Path(self.out).name
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
         r = super().ranges()
@@ -141,8 +145,8 @@ def main(cfg: Config | Resume) -> dict:
     wm = build_world_model_training(cfg, obs_shape, action_dim, key)
     world_model, trainer, rewo = wm.world_model, wm.trainer, wm.loss.rewo
 
-    from torchrl.record.loggers import get_logger
-    logger = get_logger(cfg.logger, logger_name=str(out), experiment_name="logs")
+    # a resumed run's log as its checkpoint left it (rows logged after it are cut)
+    logger = make_logger(cfg, out, None if resumed is None else resumed.get("logger", {}))
     train_loader = dataset.loader("train", cfg.batch_size, cfg.seq_len, cfg.device)
     val_loader = dataset.loader("val", cfg.batch_size, cfg.seq_len, cfg.device)
     history: list[dict] = []
@@ -153,7 +157,8 @@ def main(cfg: Config | Resume) -> dict:
                          "trainer": trainer.state_dict(), "config": dataclasses.asdict(cfg),
                          "env": cfg.env, "obs_key": key, "updates": update,
                          "history": history, "wall_s": time.perf_counter() - start,
-                         "rng": global_rng_state(), **(extra or {})}, out / "checkpoint.pt")
+                         "rng": global_rng_state(), "logger": logger_state(logger),
+                         **(extra or {})}, out / "checkpoint.pt")
         (out / "config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
 
     start, update = time.perf_counter(), 0
@@ -208,6 +213,7 @@ def main(cfg: Config | Resume) -> dict:
     if val_rows:
         plot_curves(val_rows, ["val_mse30", "val_nll", "val_kl_z"], out / "validation_curves.png",
                     title=f"{cfg.env} {cfg.method}: validation", log_keys=("val_mse30",))
+    logger.shutdown()
     return summary
 
 
