@@ -288,6 +288,35 @@ def test_return_normalisation_scales_the_actor_loss_by_the_percentile_range():
     torch.testing.assert_close(b["loss_actor"], a["loss_actor"] / scale)
 
 
+def test_advantage_objective_is_the_score_function_of_the_fixed_imagined_actions():
+    """H = 1 with a constant reward r and a constant critic c: every advantage is r + γc − c, so
+    the actor's loss is −(r + γc − c) · mean log π(u | z) of the imagined actions; the world
+    model gets no gradient."""
+    from torchrl.modules import ValueOperator
+
+    r, c, gamma = 2.0, 5.0, 0.9
+    wm = world_model((2,), d_z=3)
+    reward = TensorDictModule(_Const(r), in_keys=["z", "action"], out_keys=["reward"])
+    env = LatentImaginationEnv(wm, reward)
+    actor = make_actor(3, env.action_spec)
+    loss = ImaginedActorCriticLoss(actor, ValueOperator(_Const(c), in_keys=["z"]), env,
+                                   horizon=1, gamma=gamma, actor_objective="advantage")
+    start = TensorDict(z=torch.randn(64, 3), batch_size=[64])
+    torch.manual_seed(3)
+    out = loss(start)
+    torch.manual_seed(3)
+    with torch.no_grad():
+        traj = loss.imagine(start)
+    dist = actor.get_dist(traj.select("z"))
+    expected = -(r + gamma * c - c) * dist.log_prob(traj["action"]).mean()
+    torch.testing.assert_close(out["loss_actor"], expected)
+    out["loss_actor"].backward()
+    assert all(p.grad is None for p in wm.parameters())
+    assert sum(float(p.grad.abs().sum()) for p in actor.parameters()) > 0
+    with pytest.raises(ValueError, match="actor_objective"):
+        ImaginedActorCriticLoss(actor, make_critic(3), env, actor_objective="reinforce")
+
+
 def test_value_range_keeps_every_lambda_return_inside_the_possible_values():
     wm = world_model((2,), d_z=3)
     reward = make_reward_module(3, 1, reward_range=(0.0, 1.0))

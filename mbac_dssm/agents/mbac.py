@@ -132,6 +132,10 @@ class MBACConfig(WorldModelTrainingConfig):
     rewards are in [0, 1] per control step); off: an unbounded regression"""
     actor_critic_updates: int = 1
     """actor-critic steps per world-model step (each from its own draw of imagination starts)"""
+    actor_objective: Literal["dynamics", "advantage"] = "dynamics"
+    """the actor's gradient: dynamics (the thesis: back-propagate the λ-returns through the
+    learnt transition) or advantage (§2.4.4's score-function form log π · (R^λ − V), no
+    gradient through the transition; imagination rolls without a graph)"""
     return_norm: bool = False
     """scale the actor's λ-returns by max(1, their 5-95 percentile range), as DreamerV3 (off:
     the thesis' objective)"""
@@ -160,7 +164,7 @@ class MBACConfig(WorldModelTrainingConfig):
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (*WorldModelTrainingConfig.ADDED_FIELDS,
                                                "log_every", "collect_workers",
-                                               "collect_reset")
+                                               "collect_reset", "actor_objective")
 
     def __post_init__(self):
         if self.out is None:
@@ -242,7 +246,8 @@ class MBACAgent:
                                           horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
                                           entropy_coef=cfg.entropy_coef,
                                           return_norm=cfg.return_norm,
-                                          value_range=self._value_range())
+                                          value_range=self._value_range(),
+                                          actor_objective=cfg.actor_objective)
         self.ac_trainer = ActorCriticTrainer(ac_loss, lr_actor=cfg.lr_actor,
                                              lr_critic=cfg.lr_critic,
                                              grad_clip=cfg.ac_grad_clip,

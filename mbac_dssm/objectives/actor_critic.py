@@ -47,6 +47,14 @@ class ImaginedActorCriticLoss(LossModule):
         return_norm: divide the actor's λ-returns by ``max(1, S)``, S an exponential moving
             average (``return_norm_decay``) of their 5th-to-95th percentile range (DreamerV3);
             off: the thesis' plain objective. ``S`` is logged as ``return_range``.
+        actor_objective: ``"dynamics"`` (the thesis, Dreamer): the actor maximises the
+            λ-returns by back-propagating through the learnt transition and reward;
+            ``"advantage"`` (§2.4.4's score-function form, as DreamerV3): the imagination is
+            rolled without gradients and the actor follows ``log π(u_t | z_t) · (R^λ_t −
+            V(z_t))`` with the λ-returns and values held fixed, so no gradient passes through
+            the transition. Through an unstable equilibrium (the pendulum held upright) the
+            back-propagated gradient of H steps grows with the transition's Jacobian; the
+            advantage form's does not.
         value_range: ``(low, high)`` of the values that can exist (e.g. ``(0, r_max / (1 − γ))``
             for rewards in ``[0, r_max]``): the target critic's bootstrap is clamped into it, so
             the λ-returns (and the critic's targets) stay inside; None: unclamped (the thesis).
@@ -77,6 +85,7 @@ class ImaginedActorCriticLoss(LossModule):
             log_prob: the actor's log-probability of its sampled action.
             action_scale: the actor's scale, reported as ``action_scale``.
             action_loc: the actor's location before squashing, reported as mean ``|loc|``.
+            action: the imagined action (its log-probability in the advantage form).
             done, terminated: flags of the imagined steps (never set).
         """
 
@@ -86,6 +95,7 @@ class ImaginedActorCriticLoss(LossModule):
         log_prob: NestedKey = "action_log_prob"
         action_scale: NestedKey = "scale"
         action_loc: NestedKey = "loc"
+        action: NestedKey = "action"
         value: NestedKey = "state_value"
         done: NestedKey = "done"
         terminated: NestedKey = "terminated"
@@ -102,8 +112,13 @@ class ImaginedActorCriticLoss(LossModule):
                  *, horizon: int = 15, gamma: float = 0.99, lmbda: float = 0.95,
                  entropy_coef: float = 0.0, fast_imagination: bool = True,
                  return_norm: bool = False, return_norm_decay: float = 0.99,
-                 value_range: tuple[float, float] | None = None):
+                 value_range: tuple[float, float] | None = None,
+                 actor_objective: str = "dynamics"):
         super().__init__()
+        if actor_objective not in ACTOR_OBJECTIVES:
+            raise ValueError(f"actor_objective must be one of {ACTOR_OBJECTIVES}, got "
+                             f"{actor_objective!r}")
+        self.actor_objective = actor_objective
         self.actor_network = actor
         self.convert_to_functional(critic, "value_network", create_target_params=True)
         self.imagined_env = imagined_env
@@ -154,6 +169,18 @@ class ImaginedActorCriticLoss(LossModule):
             self.return_range.mul_(decay).add_((1 - decay) * spread)
         return self.return_range.clamp(min=1.0)
 
+    def _score(self, traj: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """``log π(u_t | z_t)`` of the imagined (fixed) actions, with gradients to the actor's
+        parameters only, and the log-probability of a fresh reparameterised sample (the
+        entropy estimate, as the dynamics form has it)."""
+        states = traj.select(*self.actor_network.in_keys).detach()
+        with set_exploration_type(ExplorationType.RANDOM):
+            dist = self.actor_network.get_dist(states)
+        action = traj.get(self.tensor_keys.action).detach()  # TanhNormal clamps ±1 itself
+        log_prob = _event_log_prob(dist, action)
+        fresh = dist.rsample()
+        return log_prob, _event_log_prob(dist, fresh)
+
     def imagine(self, tensordict: TensorDictBase) -> TensorDictBase:
         """``[N, H]`` imagined steps from the (flattened, detached) start latents."""
         z = tensordict.get(self.tensor_keys.state).detach()
@@ -167,7 +194,9 @@ class ImaginedActorCriticLoss(LossModule):
                                tensordict=env.reset(start))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        traj = self.imagine(tensordict)
+        advantage_form = self.actor_objective == "advantage"
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not advantage_form):
+            traj = self.imagine(tensordict)
         next_value = self._values(traj.get("next"), target=True)  # V_target(z_{t+1})
         if self.value_range is not None:  # a bootstrap outside the possible values is wrong
             next_value = next_value.clamp(*self.value_range)
@@ -175,15 +204,21 @@ class ImaginedActorCriticLoss(LossModule):
         discount = torch.full_like(lambda_return, self.gamma)
         discount[:, 0] = 1.0
         discount = discount.cumprod(dim=1)
-        loss_actor = -(discount * lambda_return / self._return_scale(lambda_return)).mean()
-        log_prob = traj.get(self.tensor_keys.log_prob, None)
-        entropy = -log_prob.mean() if log_prob is not None else _mean_or_nan(None)
+        value = self._values(traj.detach(), target=False)  # V(z_t) on imagined states
+        scale = self._return_scale(lambda_return)
+        if advantage_form:
+            log_prob, entropy_sample = self._score(traj)
+            advantage = ((lambda_return - value) / scale).detach()
+            loss_actor = -(discount * log_prob * advantage).mean()
+        else:
+            loss_actor = -(discount * lambda_return / scale).mean()
+            entropy_sample = traj.get(self.tensor_keys.log_prob, None)
+        entropy = -entropy_sample.mean() if entropy_sample is not None else _mean_or_nan(None)
         if self.entropy_coef:
-            if log_prob is None:
+            if entropy_sample is None:
                 raise KeyError(f"entropy_coef > 0 needs {self.tensor_keys.log_prob!r} from the "
                                f"actor (return_log_prob=True)")
             loss_actor = loss_actor - self.entropy_coef * entropy
-        value = self._values(traj.detach(), target=False)  # V(z_t) on imagined states
         loss_value = 0.5 * (discount * (value - lambda_return.detach()).pow(2)).mean()
         return TensorDict({
             "loss_actor": loss_actor, "loss_value": loss_value,
@@ -195,6 +230,16 @@ class ImaginedActorCriticLoss(LossModule):
             "action_scale": _mean_or_nan(traj.get(self.tensor_keys.action_scale, None)),
             "action_loc": _mean_or_nan(_abs_or_none(traj.get(self.tensor_keys.action_loc, None))),
         }, batch_size=[])
+
+
+ACTOR_OBJECTIVES = ("dynamics", "advantage")
+"""what the actor's gradient is (see :class:`ImaginedActorCriticLoss`)"""
+
+
+def _event_log_prob(dist, action: torch.Tensor) -> torch.Tensor:
+    """``dist.log_prob(action)`` shaped like the λ-returns (``[..., 1]``)."""
+    lp = dist.log_prob(action)
+    return lp.unsqueeze(-1) if lp.dim() == action.dim() - 1 else lp
 
 
 def _percentile_range(x: torch.Tensor) -> torch.Tensor:
