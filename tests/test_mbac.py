@@ -317,6 +317,20 @@ def test_advantage_objective_is_the_score_function_of_the_fixed_imagined_actions
         ImaginedActorCriticLoss(actor, make_critic(3), env, actor_objective="reinforce")
 
 
+def test_actor_loc_bound_keeps_the_location_before_the_tanh_inside_the_bound():
+    from torchrl.data import Bounded
+
+    spec = Bounded(-1.0, 1.0, shape=(1,))
+    z = TensorDict(z=torch.randn(5, 3), batch_size=[5])
+    for bound, expected in ((5.0, 5.0), (0.0, 100.0)):
+        actor = make_actor(3, spec, loc_bound=bound)
+        last = [m for m in actor.modules() if isinstance(m, nn.Linear)][-1]
+        with torch.no_grad():
+            last.weight.zero_()
+            last.bias.fill_(100.0)
+        torch.testing.assert_close(actor.get_dist(z).loc, torch.full((5, 1), expected))
+
+
 def test_value_range_keeps_every_lambda_return_inside_the_possible_values():
     wm = world_model((2,), d_z=3)
     reward = make_reward_module(3, 1, reward_range=(0.0, 1.0))

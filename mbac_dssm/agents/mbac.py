@@ -132,6 +132,9 @@ class MBACConfig(WorldModelTrainingConfig):
     rewards are in [0, 1] per control step); off: an unbounded regression"""
     actor_critic_updates: int = 1
     """actor-critic steps per world-model step (each from its own draw of imagination starts)"""
+    actor_loc_bound: float = 0.0
+    """keep the actor's location before the tanh in (−b, b), b · tanh(loc / b) (0: unbounded,
+    the thesis; DreamerV1: 5)"""
     actor_objective: Literal["dynamics", "advantage"] = "dynamics"
     """the actor's gradient: dynamics (the thesis: back-propagate the λ-returns through the
     learnt transition) or advantage (§2.4.4's score-function form log π · (R^λ − V), no
@@ -164,7 +167,8 @@ class MBACConfig(WorldModelTrainingConfig):
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (*WorldModelTrainingConfig.ADDED_FIELDS,
                                                "log_every", "collect_workers",
-                                               "collect_reset", "actor_objective")
+                                               "collect_reset", "actor_objective",
+                                               "actor_loc_bound")
 
     def __post_init__(self):
         if self.out is None:
@@ -175,7 +179,8 @@ class MBACConfig(WorldModelTrainingConfig):
     def ranges(self) -> dict[str, tuple[str, ...]]:
         r = super().ranges()
         return dict(non_negative=(*r["non_negative"], "minutes", "ac_grad_clip", "entropy_coef",
-                                  "expl_noise", "warmup_updates", "imagine_starts"),
+                                  "expl_noise", "warmup_updates", "imagine_starts",
+                                  "actor_loc_bound"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
@@ -227,7 +232,8 @@ class MBACAgent:
         reward_range = (0.0, float(cfg.action_repeat)) if cfg.reward_bound else None
         self.agent = LatentAgent(cfg.d_z, action_spec, reward_hidden=cfg.reward_hidden,
                                  actor_hidden=cfg.actor_hidden, critic_hidden=cfg.critic_hidden,
-                                 reward_range=reward_range).to(cfg.device)
+                                 reward_range=reward_range,
+                                 actor_loc_bound=cfg.actor_loc_bound).to(cfg.device)
         set_mlp_precision(self.agent, cfg.mlp_precision)
         if cfg.agent_from:
             self._load_actor_critic(load_checkpoint(cfg.agent_from))

@@ -110,11 +110,13 @@ class _ScaleFloor(nn.Module):
 
 
 def make_actor(d_z: int, action_spec: Bounded, hidden: Sequence[int] = (128, 128), *,
-               min_scale: float = 1e-2, latent_key: NestedKey = "z",
+               min_scale: float = 1e-2, loc_bound: float = 0.0, latent_key: NestedKey = "z",
                log_prob_key: NestedKey = "action_log_prob") -> ProbabilisticActor:
     """``π(u | z)``: MLP (Table B.3: 128-128) → ``(loc, scale)`` → ``TanhNormal`` in the
     action box. ``ExplorationType.RANDOM`` samples (reparameterised), ``DETERMINISTIC`` takes
-    the mode."""
+    the mode. ``loc_bound`` > 0 keeps the location before the tanh in ``(−b, b)`` through
+    ``b · tanh(loc / b)`` (TorchRL's ``tanh_loc``; DreamerV1 uses b = 5): a score-function
+    gradient cannot then push it to saturations it never returns from."""
     d_u = action_spec.shape[-1]
     net = nn.Sequential(mlp(d_z, 2 * d_u, hidden),
                         NormalParamExtractor(scale_mapping="biased_softplus_1.0"))
@@ -124,7 +126,9 @@ def make_actor(d_z: int, action_spec: Bounded, hidden: Sequence[int] = (128, 128
     return ProbabilisticActor(
         TensorDictSequential(module, floor), in_keys=["loc", "scale"], out_keys=["action"],
         spec=action_spec, distribution_class=TanhNormal,
-        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high,
+                             **({"tanh_loc": True, "upscale": float(loc_bound)}
+                                if loc_bound > 0 else {})},
         return_log_prob=True, log_prob_key=log_prob_key, default_interaction_type="random")
 
 
@@ -141,10 +145,10 @@ class LatentAgent(nn.Module):
 
     def __init__(self, d_z: int, action_spec, *, reward_hidden=(256, 256),
                  actor_hidden=(128, 128), critic_hidden=(256, 256),
-                 reward_range: tuple[float, float] | None = None):
+                 reward_range: tuple[float, float] | None = None, actor_loc_bound: float = 0.0):
         super().__init__()
         d_u = action_spec.shape[-1]
         self.reward_model = make_reward_module(d_z, d_u, reward_hidden,
                                                reward_range=reward_range)
-        self.actor = make_actor(d_z, action_spec, actor_hidden)
+        self.actor = make_actor(d_z, action_spec, actor_hidden, loc_bound=actor_loc_bound)
         self.critic = make_critic(d_z, critic_hidden)
