@@ -28,6 +28,9 @@ THESIS_WIDTHS = dict(vector_hidden=(512, 512), z_hidden=(256, 256), y_dec_hidden
                      init_hidden=(256, 256), reward_hidden=(256, 256), critic_hidden=(256, 256))
 """Tables B.1-B.3 (the cpu presets before the speed work used them)"""
 
+ADVANTAGE = dict(actor_objective="advantage", actor_loc_bound=5.0)
+"""the advantage form of the actor (imagination without a graph)"""
+
 # name: (env, preset, precision of MLPs and convs, imagination through env.rollout, overrides)
 CONFIGS = {
     "state-thesis-f32-rollout": ("pendulum-state", "cpu", "float32", True, THESIS_WIDTHS),
@@ -36,6 +39,8 @@ CONFIGS = {
     "pixels-thesis-f32-rollout": ("pendulum-pixels", "cpu", "float32", True, THESIS_WIDTHS),
     "pixels-cpu-f32": ("pendulum-pixels", "cpu", "float32", False, {}),
     "pixels-cpu-bf16": ("pendulum-pixels", "cpu", "bfloat16", False, {}),
+    "state-cpu-bf16-advantage": ("pendulum-state", "cpu", "bfloat16", False, ADVANTAGE),
+    "pixels-cpu-bf16-advantage": ("pendulum-pixels", "cpu", "bfloat16", False, ADVANTAGE),
     "state-full-f32": ("pendulum-state", "full", "float32", False, {}),
     "state-full-bf16": ("pendulum-state", "full", "bfloat16", False, {}),
     "pixels-full-f32": ("pendulum-pixels", "full", "float32", False, {}),
