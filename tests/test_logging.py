@@ -82,7 +82,7 @@ def tiny_state_data(tmp_path_factory):
 
 
 def test_a_resumed_sequence_model_run_logs_into_its_project_folder_without_repeats(
-        tiny_state_data, tmp_path, monkeypatch):
+        tiny_state_data, tmp_path, monkeypatch, die_at_second_save):
     sweep = tmp_path / "sweep"
 
     def config(out, name):
@@ -93,14 +93,7 @@ def test_a_resumed_sequence_model_run_logs_into_its_project_folder_without_repea
                            project=str(sweep), run_name=name)
 
     seq.main(config("whole", "whole"))
-    real_save, saves = seq.save_checkpoint, []
-
-    def save_then_die_at_the_second(payload, path):  # the checkpoint at update 5 survives
-        if saves:
-            raise KeyboardInterrupt
-        saves.append(real_save(payload, path))
-
-    monkeypatch.setattr(seq, "save_checkpoint", save_then_die_at_the_second)
+    die_at_second_save(seq)  # the checkpoint at update 5 survives
     with pytest.raises(KeyboardInterrupt):
         seq.main(config("cut", "cut"))
     monkeypatch.undo()

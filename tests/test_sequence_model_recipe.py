@@ -145,17 +145,11 @@ def test_compare_transfer_runs_three_methods_on_one_dataset_and_reports(base_run
 
 def test_a_killed_run_resumes_to_the_same_weights_and_a_used_out_is_refused(tiny_state_data,
                                                                              tmp_path,
-                                                                             monkeypatch):
+                                                                             monkeypatch,
+                                                                             die_at_second_save):
     values = dict(env="pendulum-state", data=str(tiny_state_data), updates=10, d_z=3, **SMALL)
     whole = seq.main(config(out=str(tmp_path / "whole"), **values))
-    real_save, saves = seq.save_checkpoint, []
-
-    def save_then_die_at_the_second(payload, path):  # the checkpoint at update 5 survives
-        if saves:
-            raise KeyboardInterrupt
-        saves.append(real_save(payload, path))
-
-    monkeypatch.setattr(seq, "save_checkpoint", save_then_die_at_the_second)
+    die_at_second_save(seq)  # the checkpoint at update 5 survives
     with pytest.raises(KeyboardInterrupt):
         seq.main(config(out=str(tmp_path / "cut"), **values))
     monkeypatch.undo()
