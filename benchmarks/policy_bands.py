@@ -23,6 +23,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mbac_dssm.agents.mbac import MBACAgent
+from mbac_dssm.evaluation.metrics import pendulum_model_accuracy
 
 BANDS = ((-1.0, 0.0), (0.0, 0.9), (0.9, 0.97), (0.97, 0.99), (0.99, 1.01))
 
@@ -33,6 +34,8 @@ def main() -> None:
     parser.add_argument("run", help="an MBAC run folder on pendulum-state")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--horizon", type=int, default=10,
+                        help="decisions of the open-loop predictions (default: 10)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:  # resume reads (and tidies) a folder: a copy
         shutil.copytree(args.run, f"{tmp}/run", ignore=shutil.ignore_patterns(".replay-live"))
@@ -61,6 +64,15 @@ def main() -> None:
         if m.any():
             print(f"[{low:+.2f}, {high:+.2f})  {int(m.sum()):9d}  {float(loc[m].abs().mean()):5.2f}  "
                   f"{float(act[m].abs().mean()):.2f}  {float((act[m].abs() > 0.95).float().mean()):.2f}")
+    horizon = args.horizon
+    print(f"the world model in these episodes (errors in degrees; open loop {horizon} decisions "
+          f"with the actions taken; exits: the pole leaves 12° within {horizon} decisions)")
+    print("cos θ band      decisions  filter angle  one-step Δθ  open loop  exits  predicted")
+    for row in pendulum_model_accuracy(agent.world_model, episodes, horizon=horizon):
+        low, high = row["band"]
+        print(f"[{low:+.2f}, {high:+.2f})  {row['n']:9d}  {row['angle_err']:12.2f}  "
+              f"{row['step_err']:11.2f}  {row['open_loop_err']:9.2f}  {row['exits']:5d}  "
+              f"{row['exits_predicted']:9d}")
 
 
 if __name__ == "__main__":

@@ -194,3 +194,30 @@ def test_auto_conv_precision_is_bfloat16_only_on_a_cpu_with_native_support():
     assert resolve_conv_precision("bfloat16", "cpu") == "bfloat16"
     with pytest.raises(ValueError, match="auto"):
         resolve_conv_precision("float16", "cpu")
+
+
+def test_pendulum_model_accuracy_counts_true_exits_and_bins_errors_by_band():
+    from mbac_dssm.evaluation.metrics import pendulum_model_accuracy
+
+    torch.manual_seed(0)
+    wm = small(d_y=4, d_z=3)
+    length, horizon = 40, 5
+    theta = torch.deg2rad(torch.linspace(0.0, 39.0, length))  # 1° per decision, away from up
+    td = TensorDict(observation=torch.stack([theta.cos(), theta.sin()], -1),
+                    z=torch.randn(length, 3), action=torch.rand(length, 1) * 2 - 1,
+                    batch_size=[length])
+    rows = pendulum_model_accuracy(wm, [td], horizon=horizon, exit_deg=12.0)
+    assert sum(r["n"] for r in rows) == length
+    band = rows[-1]  # cos θ ≥ 0.99: θ < 8.1°, decisions 0..8
+    assert band["n"] == 9
+    # the truth leaves 12° (θ_13 = 13°) within 5 decisions from t = 8 on: only t = 8 in the band
+    assert band["exits"] == 1 and 0 <= band["exits_predicted"] <= 1
+    swing = rows[0]  # cos θ < 0.97 (θ > 14.1°): every start t = 15..34 exits (already out)
+    assert swing["exits"] == length - horizon - 15
+    with torch.no_grad():
+        xh = wm.decode(td["z"])
+    err = torch.rad2deg(torch.remainder(torch.atan2(xh[:, 1], xh[:, 0]) - theta + torch.pi,
+                                        2 * torch.pi) - torch.pi).abs()
+    assert band["angle_err"] == pytest.approx(float(err[:9].mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="more than 5 decisions"):
+        pendulum_model_accuracy(wm, [td[:5]], horizon=horizon)

@@ -108,3 +108,77 @@ def linear_probe_r2(z_train: torch.Tensor, s_train: torch.Tensor, z_val: torch.T
     tt, tv = probe_targets(flat(s_train), physics_names), probe_targets(flat(s_val), physics_names)
     zv1 = torch.cat([zv.double(), torch.ones(zv.shape[0], 1, dtype=torch.float64)], dim=1)
     return {name: r2_score(zv1 @ fit_linear_probe(zt, tt[name]), tv[name]) for name in tt}
+
+
+PENDULUM_BANDS = ((-1.01, 0.97), (0.97, 0.99), (0.99, 1.01))
+"""bands of cos θ (θ = 0 upright): the swing, the edge (8°–14°, where the motor stops holding the
+pole at ~12°), the rewarded band (within 8°)"""
+
+
+def _angle(x: torch.Tensor) -> torch.Tensor:
+    return torch.atan2(x[..., 1], x[..., 0])
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(a + torch.pi, 2 * torch.pi) - torch.pi
+
+
+@torch.no_grad()
+def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDictBase], *,
+                            horizon: int = 10, exit_deg: float = 12.0,
+                            bands: tuple[tuple[float, float], ...] = PENDULUM_BANDS
+                            ) -> list[dict]:
+    """How well a pendulum-state world model knows where the pole is and where it goes, in the
+    episodes a policy played (closed loop, e.g. the evaluation's), by band of cos θ.
+
+    Per band: ``n`` decisions; ``angle_err`` the mean |error| in degrees of the filter's angle
+    (the decoded posterior mean the actor read, ``"z"``) against the true angle; ``step_err``
+    the mean |error| of the model's one-decision angle change ``decode(q_trans(z, u)) −
+    decode(z)`` against the true change (the velocity the model believes); ``open_loop_err``
+    the mean |angle error| after ``horizon`` decisions predicted open loop from ``z`` with the
+    actions taken; ``exits`` the decisions from which the true pole leaves ``exit_deg`` of
+    upright within ``horizon`` decisions, and ``exits_predicted`` those of them where the
+    open-loop prediction leaves it too (a model that never shows the fall predicts none).
+
+    Args:
+        world_model: the run's DVBF.
+        episodes: ``[L]`` TensorDicts with ``"observation"`` (cos θ, sin θ), ``"z"`` (the
+            filter's mean when acting) and ``"action"``, L > ``horizon``.
+    """
+    rows = [dict(band=b, n=0, angle_err=0.0, step_err=0.0, open_loop_err=0.0, exits=0,
+                 exits_predicted=0, _n_step=0, _n_open=0) for b in bands]
+    deg, edge = 180.0 / torch.pi, exit_deg * torch.pi / 180.0
+    for td in episodes:
+        obs, z, u = td.get("observation"), td.get("z"), td.get("action")
+        if obs.shape[-1] != 2 or obs.shape[0] <= horizon:
+            raise ValueError("pendulum_model_accuracy needs (cos θ, sin θ) observations of "
+                             f"more than {horizon} decisions, got {tuple(obs.shape)}")
+        theta = _angle(obs)
+        theta_hat = _angle(world_model.decode(z))
+        nxt = world_model.transition_step(z[:-1], u[:-1], sample_next=False).z
+        step_err = (_wrap(_angle(world_model.decode(nxt)) - theta_hat[:-1])
+                    - _wrap(theta[1:] - theta[:-1])).abs()
+        starts = obs.shape[0] - horizon
+        plans = torch.stack([u[t:t + horizon] for t in range(starts)])
+        pred = _angle(world_model.decode(world_model.rollout(z[:starts], plans)))
+        truth = torch.stack([theta[t + 1:t + 1 + horizon] for t in range(starts)])
+        exits = (_wrap(truth).abs() > edge).any(-1)
+        predicted = (_wrap(pred).abs() > edge).any(-1)
+        final_err = _wrap(pred[:, -1] - truth[:, -1]).abs()
+        cos = obs[:, 0]
+        for row, (low, high) in zip(rows, bands):
+            m = (cos >= low) & (cos < high)
+            ms = m[:starts]
+            row["n"] += int(m.sum())
+            row["angle_err"] += float(_wrap(theta_hat - theta)[m].abs().sum() * deg)
+            row["step_err"] += float(step_err[m[:-1]].sum() * deg)
+            row["open_loop_err"] += float(final_err[ms].sum() * deg)
+            row["exits"] += int(exits[ms].sum())
+            row["exits_predicted"] += int((exits & predicted)[ms].sum())
+            row["_n_step"] += int(m[:-1].sum())
+            row["_n_open"] += int(ms.sum())
+    for row in rows:
+        row["angle_err"] /= max(row["n"], 1)
+        row["step_err"] /= max(row.pop("_n_step"), 1)
+        row["open_loop_err"] /= max(row.pop("_n_open"), 1)
+    return rows
