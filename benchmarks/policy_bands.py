@@ -23,7 +23,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mbac_dssm.agents.mbac import MBACAgent
-from mbac_dssm.evaluation.metrics import pendulum_model_accuracy
+from mbac_dssm.evaluation.metrics import pendulum_action_effect, pendulum_model_accuracy
 
 BANDS = ((-1.0, 0.0), (0.0, 0.9), (0.9, 0.97), (0.97, 0.99), (0.99, 1.01))
 
@@ -67,12 +67,16 @@ def main() -> None:
     horizon = args.horizon
     print(f"the world model in these episodes (errors in degrees; open loop {horizon} decisions "
           f"with the actions taken; exits: the pole leaves 12° within {horizon} decisions)")
-    print("cos θ band      decisions  filter angle  one-step Δθ  open loop  exits  predicted")
+    print("cos θ band      decisions  filter angle  one-step Δθ  open loop  exits  predicted"
+          "  action effect")
     for row in pendulum_model_accuracy(agent.world_model, episodes, horizon=horizon):
         low, high = row["band"]
         print(f"[{low:+.2f}, {high:+.2f})  {row['n']:9d}  {row['angle_err']:12.2f}  "
               f"{row['step_err']:11.2f}  {row['open_loop_err']:9.2f}  {row['exits']:5d}  "
-              f"{row['exits_predicted']:9d}")
+              f"{row['exits_predicted']:9d}  {row['action_effect']:13.2f}")
+    truth = pendulum_action_effect(3, agent.cfg.action_repeat)
+    print(f"action effect: the angle after 3 decisions of torque +1 against -1, in the model "
+          f"(above) and in the simulator from upright at rest: {truth:.2f}°")
 
 
 if __name__ == "__main__":

@@ -368,3 +368,31 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     again = curriculum.main(cfg)  # finished stages are reused, not retrained
     assert again["pixel_return"] == summary["pixel_return"]
     assert (tmp_path / "cur" / "state" / "summary.json").stat().st_mtime == before
+
+
+def test_expl_epsilon_replaces_that_share_of_collected_actions_with_uniform_kicks(tmp_path):
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+
+    shares = {}
+    for eps in (0.0, 0.5):
+        cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                          out=str(tmp_path / f"e{eps}"), seed=0, traj_len=20, init_steps=20,
+                          expl_noise=0.0, expl_epsilon=eps, device="cpu")
+        agent = MBACAgent(cfg)
+        last = [m for m in agent.agent.actor.modules() if isinstance(m, nn.Linear)][-1]
+        with torch.no_grad():  # an actor that always pushes: loc +3 (tanh 0.995), scale 0.01
+            last.weight.zero_()
+            last.bias.copy_(torch.tensor([3.0, -20.0]))
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.RANDOM):
+            td = agent.acting_env.rollout(400, policy=agent.explore_policy)
+        agent.close()
+        action = td["action"].squeeze(-1)
+        shares[eps] = float((action < 0.9).float().mean())  # kicks: uniform on [-1, 1]
+        # the filter's next step fuses with the action taken (the kicked one)
+        torch.testing.assert_close(td["next", "filter_u_prev"], td["action"])
+    assert shares[0.0] == 0.0
+    assert 0.5 * 0.95 - 0.1 < shares[0.5] < 0.5 * 0.95 + 0.1  # P(kick) · P(uniform < 0.9)

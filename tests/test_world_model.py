@@ -197,7 +197,7 @@ def test_auto_conv_precision_is_bfloat16_only_on_a_cpu_with_native_support():
 
 
 def test_pendulum_model_accuracy_counts_true_exits_and_bins_errors_by_band():
-    from mbac_dssm.evaluation.metrics import pendulum_model_accuracy
+    from mbac_dssm.evaluation.metrics import pendulum_action_effect, pendulum_model_accuracy
 
     torch.manual_seed(0)
     wm = small(d_y=4, d_z=3)
@@ -219,5 +219,10 @@ def test_pendulum_model_accuracy_counts_true_exits_and_bins_errors_by_band():
     err = torch.rad2deg(torch.remainder(torch.atan2(xh[:, 1], xh[:, 0]) - theta + torch.pi,
                                         2 * torch.pi) - torch.pi).abs()
     assert band["angle_err"] == pytest.approx(float(err[:9].mean()), rel=1e-5)
+    assert all(abs(r["action_effect"]) < 180 for r in rows)
+    # the motor from upright at rest: torque +1 against -1 turns the pole apart, and more the
+    # longer it pushes (about t² early on)
+    one, three = pendulum_action_effect(1, 4), pendulum_action_effect(3, 4)
+    assert 0 < one < three and 10 < three < 15 and three / one > 4
     with pytest.raises(ValueError, match="more than 5 decisions"):
         pendulum_model_accuracy(wm, [td[:5]], horizon=horizon)

@@ -151,6 +151,11 @@ class MBACConfig(WorldModelTrainingConfig):
     """Polyak rate of the target critic"""
     expl_noise: float = 0.3
     """std of the Gaussian noise added to the sampled action while collecting"""
+    expl_epsilon: float = 0.0
+    """probability per collected decision that the action is replaced by a uniformly random one
+    (TorchRL's EGreedyModule, after the Gaussian noise): kicks uncorrelated with the state, so
+    that the data keep showing what an action does where the policy's own actions follow the
+    state closely (the balanced pole); 0: none (the thesis)"""
     eval_every: int = 8000
     """env steps between evaluations"""
     eval_episodes: int = 3
@@ -168,7 +173,7 @@ class MBACConfig(WorldModelTrainingConfig):
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (*WorldModelTrainingConfig.ADDED_FIELDS,
                                                "log_every", "collect_workers",
                                                "collect_reset", "actor_objective",
-                                               "actor_loc_bound")
+                                               "actor_loc_bound", "expl_epsilon")
 
     def __post_init__(self):
         if self.out is None:
@@ -182,7 +187,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                   "expl_noise", "warmup_updates", "imagine_starts",
                                   "actor_loc_bound"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
-                    unit=(*r["unit"], "lmbda"),
+                    unit=(*r["unit"], "lmbda", "expl_epsilon"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
 
     def validate(self) -> None:
@@ -259,16 +264,19 @@ class MBACAgent:
                                              grad_clip=cfg.ac_grad_clip,
                                              target_tau=cfg.target_tau)
         # acting: the filter runs inside the policy, its state inside the TensorDict
-        from torchrl.modules import AdditiveGaussianModule
+        from torchrl.modules import AdditiveGaussianModule, EGreedyModule
 
-        noise = (AdditiveGaussianModule(action_spec, sigma_init=cfg.expl_noise,
+        noise = [AdditiveGaussianModule(action_spec, sigma_init=cfg.expl_noise,
                                         sigma_end=cfg.expl_noise, annealing_num_steps=1)
-                 if cfg.expl_noise > 0 else None)
+                 ] if cfg.expl_noise > 0 else []
+        if cfg.expl_epsilon > 0:
+            noise.append(EGreedyModule(action_spec, eps_init=cfg.expl_epsilon,
+                                       eps_end=cfg.expl_epsilon, annealing_num_steps=1))
         # with collect_workers > 1: worker processes (ParallelEnvs) for collection and evaluation
         self._workers: dict[str, ParallelEnv] = {}
         self.acting_env = acting_env(self._on_model_device(self._collect_env()), self.world_model)
         self.explore_policy = acting_policy(self.world_model, self.agent.actor, self.obs_key,
-                                            noise)
+                                            *noise)
         self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
         self.eval_env = acting_env(self._on_model_device(
             self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)

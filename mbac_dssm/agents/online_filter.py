@@ -139,10 +139,10 @@ def acting_env(env: EnvBase, world_model: MultiLevelDVBF) -> TransformedEnv:
 
 
 def acting_policy(world_model: MultiLevelDVBF, actor: TensorDictModule, obs_key: str,
-                  exploration: nn.Module | None = None) -> TensorDictSequential:
-    """Filter, act (optionally add exploration noise), record the action."""
-    parts = [OnlineFilter(world_model, obs_key), actor]
-    if exploration is not None:
-        parts.append(exploration)
+                  *exploration: nn.Module) -> TensorDictSequential:
+    """Filter, act, explore (the ``exploration`` modules in order, e.g. TorchRL's
+    ``AdditiveGaussianModule`` and ``EGreedyModule``), record the action."""
+    parts = [OnlineFilter(world_model, obs_key), actor,
+             *(m for m in exploration if m is not None)]
     parts.append(RecordAction(world_model.config.k_init))
     return TensorDictSequential(*parts)

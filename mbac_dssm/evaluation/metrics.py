@@ -125,7 +125,7 @@ def _wrap(a: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDictBase], *,
-                            horizon: int = 10, exit_deg: float = 12.0,
+                            horizon: int = 10, exit_deg: float = 12.0, effect_horizon: int = 3,
                             bands: tuple[tuple[float, float], ...] = PENDULUM_BANDS
                             ) -> list[dict]:
     """How well a pendulum-state world model knows where the pole is and where it goes, in the
@@ -138,7 +138,10 @@ def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDi
     the mean |angle error| after ``horizon`` decisions predicted open loop from ``z`` with the
     actions taken; ``exits`` the decisions from which the true pole leaves ``exit_deg`` of
     upright within ``horizon`` decisions, and ``exits_predicted`` those of them where the
-    open-loop prediction leaves it too (a model that never shows the fall predicts none).
+    open-loop prediction leaves it too (a model that never shows the fall predicts none);
+    ``action_effect`` the mean angle difference in degrees after ``effect_horizon`` decisions
+    predicted open loop from ``z`` under a constant action +1 against −1 (what the model
+    believes the motor does there; compare :func:`pendulum_action_effect`, the simulator's).
 
     Args:
         world_model: the run's DVBF.
@@ -146,7 +149,7 @@ def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDi
             filter's mean when acting) and ``"action"``, L > ``horizon``.
     """
     rows = [dict(band=b, n=0, angle_err=0.0, step_err=0.0, open_loop_err=0.0, exits=0,
-                 exits_predicted=0, _n_step=0, _n_open=0) for b in bands]
+                 exits_predicted=0, action_effect=0.0, _n_step=0, _n_open=0) for b in bands]
     deg, edge = 180.0 / torch.pi, exit_deg * torch.pi / 180.0
     for td in episodes:
         obs, z, u = td.get("observation"), td.get("z"), td.get("action")
@@ -165,6 +168,9 @@ def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDi
         exits = (_wrap(truth).abs() > edge).any(-1)
         predicted = (_wrap(pred).abs() > edge).any(-1)
         final_err = _wrap(pred[:, -1] - truth[:, -1]).abs()
+        push = torch.ones(z.shape[0], effect_horizon, u.shape[-1], dtype=u.dtype)
+        effect = _wrap(_angle(world_model.decode(world_model.rollout(z, push)))[:, -1]
+                       - _angle(world_model.decode(world_model.rollout(z, -push)))[:, -1])
         cos = obs[:, 0]
         for row, (low, high) in zip(rows, bands):
             m = (cos >= low) & (cos < high)
@@ -175,10 +181,33 @@ def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDi
             row["open_loop_err"] += float(final_err[ms].sum() * deg)
             row["exits"] += int(exits[ms].sum())
             row["exits_predicted"] += int((exits & predicted)[ms].sum())
+            row["action_effect"] += float(effect[m].sum() * deg)
             row["_n_step"] += int(m[:-1].sum())
             row["_n_open"] += int(ms.sum())
     for row in rows:
         row["angle_err"] /= max(row["n"], 1)
+        row["action_effect"] /= max(row["n"], 1)
         row["step_err"] /= max(row.pop("_n_step"), 1)
         row["open_loop_err"] /= max(row.pop("_n_open"), 1)
     return rows
+
+
+def pendulum_action_effect(decisions: int = 3, action_repeat: int = 4) -> float:
+    """The simulator's answer to :func:`pendulum_model_accuracy`'s ``action_effect``: the angle
+    difference in degrees after ``decisions`` decisions of constant torque +1 against −1, from
+    the pole upright at rest (DMC's pendulum)."""
+    import numpy as np
+    from dm_control import suite
+
+    env = suite.load("pendulum", "swingup")
+    angles = []
+    for u in (1.0, -1.0):
+        env.reset()
+        physics = env.physics
+        with physics.reset_context():
+            physics.named.data.qpos["hinge"] = np.pi
+            physics.named.data.qvel["hinge"] = 0.0
+        for _ in range(decisions * action_repeat):
+            env.step([u])
+        angles.append(float(physics.named.data.qpos["hinge"][0]))
+    return float(np.rad2deg(angles[0] - angles[1]))
