@@ -89,8 +89,15 @@ MBAC_PRESETS: dict[tuple[str, str], dict] = {
                                      collect_every=200, init_steps=10_000, warmup_updates=10_000,
                                      env_steps=100_000, eval_every=10_000, imagine_starts=0,
                                      minutes=0.0),
+    # the state agent's learning flags of docs/results.md ("the agent holds the balance"):
+    # σ_x = 0.05 (a filter precise to ~1° at the top; ζ_rec keeps the initial phase's switch at
+    # the same error), the advantage form with a bounded location, training trajectories from
+    # random states and twice the collection noise (the motor's effect stays in the data)
     ("pendulum-state", "cpu"): dict(_MBAC_CPU, batch_size=64, warmup_updates=1000,
-                                    env_steps=100_000, eval_every=10_000, minutes=40.0),
+                                    env_steps=100_000, eval_every=10_000, minutes=40.0,
+                                    obs_scale=0.05, zeta_rec=-3.08, actor_objective="advantage",
+                                    actor_loc_bound=5.0, collect_reset="random",
+                                    expl_noise=0.6),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]

@@ -4,7 +4,8 @@
    final checkpoint carries ψ* and the Fisher F of its world model.
 2. Model-based actor-critic on the pixel pendulum with ``--method bu`` from that checkpoint: ψ is
    loaded and the Bayesian-update constraint keeps it near ψ* while the new pixel encoder and
-   decoder learn (and optionally ``--agent-from`` the state agent's actor and critic).
+   decoder learn (and optionally ``--agent-from`` the state agent's actor and critic; the actor
+   then keeps the state agent's ``--actor-loc-bound``, unless ``--stage-args`` names one).
 
 Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/state`` and
 ``<out>/pixels``, logged as the runs ``<name>-state`` and ``<name>-pixels`` (``<name>``: a
@@ -82,6 +83,9 @@ def main(cfg: Config) -> dict:
                   minutes=cfg.state_minutes, run_name=f"{name}-state", **common)
     base = str(out / "state" / "checkpoint.pt")
     # 2. the target task: pixel pendulum, ψ (and the constraint) from the base
+    if cfg.agent_from_base and "actor_loc_bound" not in common:  # the loaded actor's own form
+        saved = json.loads((out / "state" / "config.json").read_text())
+        common["actor_loc_bound"] = float(saved.get("actor_loc_bound", 0.0))
     pixels = stage(out / "pixels", env="pendulum-pixels", method=cfg.method, init_from=base,
                    agent_from=base if cfg.agent_from_base else None,
                    agent_from_reward=cfg.agent_from_base,
