@@ -1,4 +1,5 @@
-"""Sequence-model metrics (thesis §4.2.2): MSE-30, NLL / KL-z on held-out data, linear probes."""
+"""Sequence-model metrics (thesis §4.2.2): MSE-30, NLL / KL-z on held-out data, linear probes;
+and, for a pendulum-state agent, its world model's accuracy by angle band in played episodes."""
 from __future__ import annotations
 
 import torch
@@ -168,7 +169,8 @@ def pendulum_model_accuracy(world_model: MultiLevelDVBF, episodes: list[TensorDi
         exits = (_wrap(truth).abs() > edge).any(-1)
         predicted = (_wrap(pred).abs() > edge).any(-1)
         final_err = _wrap(pred[:, -1] - truth[:, -1]).abs()
-        push = torch.ones(z.shape[0], effect_horizon, u.shape[-1], dtype=u.dtype)
+        push = torch.ones(z.shape[0], effect_horizon, u.shape[-1], dtype=u.dtype,
+                          device=u.device)
         effect = _wrap(_angle(world_model.decode(world_model.rollout(z, push)))[:, -1]
                        - _angle(world_model.decode(world_model.rollout(z, -push)))[:, -1])
         cos = obs[:, 0]
