@@ -162,8 +162,12 @@ def test_bad_names_sizes_and_variants_raise_value_errors_listing_choices():
 def test_broken_gl_backend_names_the_backend_and_the_fix():
     env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
     env["MUJOCO_GL"] = "osmesa"  # no OSMesa library on these machines
-    proc = subprocess.run([sys.executable, "-c", "import mbac_dssm.envs"], env=env,
-                          capture_output=True, text=True)
+    # PyOpenGL < 4 fails when MuJoCo is imported (mbac_dssm's import check), PyOpenGL 4 only when
+    # the first GL context is made (the renderer's check): either way one clear message
+    script = ("from mbac_dssm.envs import make_env; "
+              "make_env('pendulum-pixels', seed=0, max_steps=2).reset()")
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                          text=True)
     assert proc.returncode != 0
     assert "MUJOCO_GL='osmesa'" in proc.stderr and "MUJOCO_GL=egl" in proc.stderr
 
