@@ -64,18 +64,19 @@ def main() -> None:
         if m.any():
             print(f"[{low:+.2f}, {high:+.2f})  {int(m.sum()):9d}  {float(loc[m].abs().mean()):5.2f}  "
                   f"{float(act[m].abs().mean()):.2f}  {float((act[m].abs() > 0.95).float().mean()):.2f}")
-    horizon = args.horizon
+    horizon, effect = args.horizon, 3  # decisions: open-loop errors, the motor's effect
     print(f"the world model in these episodes (errors in degrees; open loop {horizon} decisions "
           f"with the actions taken; exits: the pole leaves 12° within {horizon} decisions)")
     print("cos θ band      decisions  filter angle  one-step Δθ  open loop  exits  predicted"
           "  action effect")
-    for row in pendulum_model_accuracy(agent.world_model, episodes, horizon=horizon):
+    for row in pendulum_model_accuracy(agent.world_model, episodes, horizon=horizon,
+                                       effect_horizon=effect):
         low, high = row["band"]
         print(f"[{low:+.2f}, {high:+.2f})  {row['n']:9d}  {row['angle_err']:12.2f}  "
               f"{row['step_err']:11.2f}  {row['open_loop_err']:9.2f}  {row['exits']:5d}  "
               f"{row['exits_predicted']:9d}  {row['action_effect']:13.2f}")
-    truth = pendulum_action_effect(3, agent.cfg.action_repeat)
-    print(f"action effect: the angle after 3 decisions of torque +1 against -1, in the model "
+    truth = pendulum_action_effect(effect, agent.cfg.action_repeat)
+    print(f"action effect: the angle after {effect} decisions of torque +1 against -1, in the model "
           f"(above) and in the simulator from upright at rest: {truth:.2f}°")
 
 

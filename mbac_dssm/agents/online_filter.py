@@ -142,7 +142,5 @@ def acting_policy(world_model: MultiLevelDVBF, actor: TensorDictModule, obs_key:
                   *exploration: nn.Module) -> TensorDictSequential:
     """Filter, act, explore (the ``exploration`` modules in order, e.g. TorchRL's
     ``AdditiveGaussianModule`` and ``EGreedyModule``), record the action."""
-    parts = [OnlineFilter(world_model, obs_key), actor,
-             *(m for m in exploration if m is not None)]
-    parts.append(RecordAction(world_model.config.k_init))
-    return TensorDictSequential(*parts)
+    return TensorDictSequential(OnlineFilter(world_model, obs_key), actor, *exploration,
+                                RecordAction(world_model.config.k_init))
