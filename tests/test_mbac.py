@@ -195,6 +195,54 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
         mbac.main(config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
 
 
+def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does_not():
+    from torchrl.objectives.utils import hold_out_net
+
+    from mbac_dssm.objectives.actor_critic import held_out
+
+    net = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Linear(2, 2))  # trainable, frozen
+    net[1].requires_grad_(False)
+    with held_out(net):
+        assert not any(p.requires_grad for p in net.parameters())
+    assert [p.requires_grad for p in net.parameters()] == [True, True, False, False]
+    with hold_out_net(net):
+        pass
+    assert all(p.requires_grad for p in net.parameters())  # the frozen layer came back trainable
+
+
+def test_freeze_psi_keeps_the_base_psi_through_world_model_and_actor_critic_updates(tmp_path):
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.agents.transfer import psi_state
+    from mbac_dssm.cli import ConfigError
+    from mbac_dssm.modules.world_model import MultiLevelDVBF, WorldModelConfig
+    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+
+    _tiny_state_base(tmp_path)
+    base_path = tmp_path / "base" / "checkpoint.pt"
+    base = load_checkpoint(base_path)
+    tiny = dict(env="pendulum-pixels", method="pt", init_from=str(base_path), init_steps=40,
+                warmup_updates=2, traj_len=20, collect_every=2, eval_every=10_000,
+                eval_episodes=1, final_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8,
+                d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
+
+    def psi_moved(name):
+        ckpt = load_checkpoint(tmp_path / name / "checkpoint.pt")
+        wm = MultiLevelDVBF(WorldModelConfig.from_dict(ckpt["world_model_config"]))
+        wm.load_state_dict(ckpt["world_model"])
+        base_psi = {k: v for k, v in base["world_model"].items() if k in psi_state(wm)}
+        return max(float((psi_state(wm)[k] - v).abs().max()) for k, v in base_psi.items())
+
+    for name, freeze in (("free", False), ("frozen", True)):
+        mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / name),
+                              freeze_psi=freeze, **tiny))
+    assert psi_moved("free") > 1e-4  # pt trains ψ (slowly) ...
+    assert psi_moved("frozen") == 0.0  # ... frozen, not one actor-critic step made it trainable
+    with pytest.raises(ConfigError, match="--freeze-psi"):
+        mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "x"),
+                              **{**tiny, "method": "scratch", "init_from": None,
+                                 "freeze_psi": True}))
+
+
 def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
     from mbac_dssm.objectives.reward import RewardModelLoss
 

@@ -226,3 +226,18 @@ def test_pendulum_model_accuracy_counts_true_exits_and_bins_errors_by_band():
     assert 0 < one < three and 10 < three < 15 and three / one > 4
     with pytest.raises(ValueError, match="more than 5 decisions"):
         pendulum_model_accuracy(wm, [td[:5]], horizon=horizon)
+
+
+def test_latent_alignment_is_one_for_the_base_itself_and_low_for_a_foreign_latent_space():
+    from mbac_dssm.envs import make_env
+    from mbac_dssm.evaluation.metrics import latent_alignment
+
+    env = make_env("pendulum-state", max_steps=30, seed=0, reset_mode="random")
+    episodes = torch.stack([env.rollout(30) for _ in range(3)])
+    env.close()
+    base = small(d_y=4, d_z=3)
+    same = latent_alignment(base, base, episodes, "observation")
+    assert same["identity_r2"] == pytest.approx(1.0) and same["linear_r2"] == pytest.approx(1.0)
+    assert same["angle_err"] == pytest.approx(same["base_angle_err"])
+    foreign = latent_alignment(small(d_y=4, d_z=3), base, episodes, "observation")
+    assert foreign["identity_r2"] < 0.5 and foreign["linear_r2"] <= 1.0

@@ -95,6 +95,9 @@ class WorldModelTrainingConfig:
     phase (docs/method.md)"""
     psi_lr_scale: float = 0.1
     """pt / bu: learning-rate scale of ψ during the initial phase"""
+    freeze_psi: bool = False
+    """pt / bu: ψ stays the base's, never trained (the Bayesian update's λ_bu → ∞ limit): only
+    the new task's encoder and decoders learn, so the target's latent space is the base's"""
     gamma_bu: float = 1.0
     """bu: γ, scale of the curriculum term"""
     zeta_bu: float = 0.3
@@ -121,7 +124,7 @@ class WorldModelTrainingConfig:
     progress: bool = True
     """show tqdm progress bars"""
 
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze_psi")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
@@ -147,6 +150,9 @@ class WorldModelTrainingConfig:
                               f"{self.seq_len}): the initial network reads the first k steps")
         if self.method != "scratch" and not self.init_from:
             raise ConfigError(f"--method {self.method} needs --init-from a base checkpoint")
+        if self.freeze_psi and self.method == "scratch":
+            raise ConfigError("--freeze-psi keeps the base's ψ: it needs --method pt or bu "
+                              "and --init-from")
         if self.init_from and not Path(self.init_from).is_file():
             raise ConfigError(f"--init-from {self.init_from}: no such checkpoint")
 
@@ -214,6 +220,10 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     groups = world_model_param_groups(world_model, cfg.lr_model, method=cfg.method,
                                       psi_lr_scale=cfg.psi_lr_scale,
                                       lambda_bu_init=cfg.lambda_bu_init)
+    if cfg.freeze_psi:
+        for _, p in world_model.psi_named_parameters():
+            p.requires_grad_(False)
+        groups = [g for g in groups if g["name"] != "psi"]
     optimizer = torch.optim.Adam([*groups, *extra_param_groups])
     trainer = WorldModelTrainer(loss, optimizer, curriculum=curriculum, extra_losses=extra_losses,
                                 grad_clip=cfg.grad_clip or None)

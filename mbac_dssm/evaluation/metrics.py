@@ -213,3 +213,42 @@ def pendulum_action_effect(decisions: int = 3, action_repeat: int = 4) -> float:
             env.step([u])
         angles.append(float(physics.named.data.qpos["hinge"][0]))
     return float(np.rad2deg(angles[0] - angles[1]))
+
+
+@torch.no_grad()
+def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
+                     episodes: TensorDictBase, obs_key: str, *, skip: int | None = None
+                     ) -> dict[str, float]:
+    """Does a transferred pendulum model's latent space mean what the base model's does?
+
+    The target model (e.g. pixels) filters ``episodes[obs_key]``; the base model (pendulum-state)
+    filters the same episodes' true (cos θ, sin θ), read from ``"physics_state"``. An actor,
+    critic and reward model learnt on the base's z act correctly on the target's z only where the
+    two agree. Returns, over all steps after the filters' first ``skip`` (default k):
+
+    * ``identity_r2``: 1 − Σ‖z − z_base‖² / Σ‖z_base − mean‖², how well z equals z_base as is
+      (1: the same coordinates; ≤ 0: no better than the mean);
+    * ``linear_r2``: the R² of the best affine map z → z_base (fitted and scored on the same
+      steps): the base's information in z, whatever its coordinates;
+    * ``angle_err``: the mean |angle| error in degrees of the base's decoder reading z, and
+      ``base_angle_err`` the same for z_base (the floor).
+
+    Args:
+        episodes: ``[N, L]`` with ``obs_key``, ``"action"`` and ``"physics_state"`` (θ first).
+    """
+    skip = world_model.config.k_init if skip is None else skip
+    theta = episodes.get("physics_state")[..., 0].float()
+    state_obs = torch.stack([theta.cos(), theta.sin()], dim=-1)
+    action = episodes.get("action")
+    z = world_model.filter(episodes.get(obs_key), action, sample_latents=False).z_loc
+    z_base = base_model.filter(state_obs, action, sample_latents=False).z_loc
+    z, z_base, theta = z[:, skip:].flatten(0, 1), z_base[:, skip:].flatten(0, 1), theta[:, skip:]
+    spread = (z_base - z_base.mean(0)).pow(2).sum()
+    z1 = torch.cat([z.double(), torch.ones(z.shape[0], 1, dtype=torch.float64)], dim=1)
+    mapped = z1 @ fit_linear_probe(z, z_base)
+    deg = 180.0 / torch.pi
+    err = lambda zz: float(_wrap(_angle(base_model.decode(zz)) - theta.flatten()).abs().mean()  # noqa: E731
+                           * deg)
+    return {"identity_r2": float(1 - (z - z_base).pow(2).sum() / spread),
+            "linear_r2": r2_score(mapped, z_base), "angle_err": err(z),
+            "base_angle_err": err(z_base)}

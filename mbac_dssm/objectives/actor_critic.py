@@ -1,6 +1,7 @@
 """Actor-critic in imagined latent rollouts (thesis §2.4.4, Algorithm 1 lines 7-11)."""
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -10,7 +11,25 @@ from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import LossModule, ValueEstimators
-from torchrl.objectives.utils import hold_out_net
+
+
+@contextlib.contextmanager
+def held_out(module: torch.nn.Module):
+    """``module``'s parameters out of the graph for the block, each flag restored as it was.
+
+    TorchRL's ``hold_out_net`` reads the first parameter's ``requires_grad`` and afterwards sets
+    every parameter's to True: a frozen part behind a trainable one (a transition frozen with
+    ``--freeze-psi`` behind the reward model) would come back trainable.
+    """
+    params = list(module.parameters())
+    flags = [p.requires_grad for p in params]
+    for p in params:
+        p.requires_grad_(False)
+    try:
+        yield
+    finally:
+        for p, flag in zip(params, flags):
+            p.requires_grad_(flag)
 
 
 class ImaginedActorCriticLoss(LossModule):
@@ -187,7 +206,7 @@ class ImaginedActorCriticLoss(LossModule):
         start = TensorDict({self.tensor_keys.latent: z.reshape(-1, z.shape[-1])},
                            batch_size=[z[..., 0].numel()])
         env = self.imagined_env
-        with hold_out_net(env), set_exploration_type(ExplorationType.RANDOM):
+        with held_out(env), set_exploration_type(ExplorationType.RANDOM):
             if self.fast_imagination and hasattr(env, "fast_rollout"):
                 return env.fast_rollout(self.horizon, self.actor_network, start)
             return env.rollout(self.horizon, policy=self.actor_network, auto_reset=False,
