@@ -66,8 +66,8 @@ def _parser_type(annotation) -> tuple[Any, dict]:
     if origin is Literal:
         return type(args[0]), {"choices": list(args)}
     if origin in (tuple, list):
-        inner, extra = _parser_type(args[0])
-        return inner, {**extra, "nargs": "+"}
+        inner, extra = _parser_type(args[0])  # names may be none (`--freeze` alone: none)
+        return inner, {**extra, "nargs": "*" if inner is str else "+"}
     if annotation is bool:
         return None, {"action": argparse.BooleanOptionalAction}
     return annotation, {}

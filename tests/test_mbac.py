@@ -210,7 +210,7 @@ def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does
     assert all(p.requires_grad for p in net.parameters())  # the frozen layer came back trainable
 
 
-def test_freeze_psi_keeps_the_base_psi_through_world_model_and_actor_critic_updates(tmp_path):
+def test_freeze_keeps_those_parts_of_the_base_psi_through_model_and_actor_critic_updates(tmp_path):
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.agents.transfer import psi_state
     from mbac_dssm.cli import ConfigError
@@ -225,22 +225,28 @@ def test_freeze_psi_keeps_the_base_psi_through_world_model_and_actor_critic_upda
                 eval_episodes=1, final_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8,
                 d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
 
-    def psi_moved(name):
+    def psi_moved(name, part=""):
         ckpt = load_checkpoint(tmp_path / name / "checkpoint.pt")
         wm = MultiLevelDVBF(WorldModelConfig.from_dict(ckpt["world_model_config"]))
         wm.load_state_dict(ckpt["world_model"])
-        base_psi = {k: v for k, v in base["world_model"].items() if k in psi_state(wm)}
+        base_psi = {k: v for k, v in base["world_model"].items() if k in psi_state(wm)
+                    and k.startswith(part)}
         return max(float((psi_state(wm)[k] - v).abs().max()) for k, v in base_psi.items())
 
-    for name, freeze in (("free", False), ("frozen", True)):
+    every = ("z_encoder", "transition", "initial_net")
+    for name, freeze in (("free", ()), ("frozen", every), ("transition", ("transition",))):
         mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / name),
-                              freeze_psi=freeze, **tiny))
+                              freeze=freeze, **tiny))
     assert psi_moved("free") > 1e-4  # pt trains ψ (slowly) ...
     assert psi_moved("frozen") == 0.0  # ... frozen, not one actor-critic step made it trainable
-    with pytest.raises(ConfigError, match="--freeze-psi"):
+    assert psi_moved("transition", "transition") == 0.0 < psi_moved("transition", "z_encoder")
+    with pytest.raises(ConfigError, match="--freeze keeps"):
         mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "x"),
                               **{**tiny, "method": "scratch", "init_from": None,
-                                 "freeze_psi": True}))
+                                 "freeze": every}))
+    with pytest.raises(ConfigError, match="not a part of ψ"):
+        mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "y"),
+                              **{**tiny, "freeze": ("y_encoder",)}))
 
 
 def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
@@ -408,6 +414,12 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     pixels = load_checkpoint(tmp_path / "cur" / "pixels" / "checkpoint.pt")
     assert pixels["config"]["init_from"].endswith("state/checkpoint.pt")
     assert pixels["config"]["method"] == "bu" and "curriculum" in pixels["model_trainer"]
+    # by default the base's transition is kept (the latent space stays the state agent's)
+    assert tuple(pixels["config"]["freeze"]) == ("transition",) and pixels["config"]["initial_phase_means"]
+    moved = [k for k, v in state["world_model"].items() if k.startswith("transition.")
+             and not torch.equal(v, pixels["world_model"][k])]
+    assert not moved and any(not torch.equal(v, pixels["world_model"][k])
+                             for k, v in state["world_model"].items() if k.startswith("z_encoder."))
     # the pixel agent started from the state agent's actor (same latent space)
     assert summary["state_env_steps"] == 240 and summary["pixel_env_steps"] == 240
     assert {"pixel_return", "random_return", "state_base_return"} <= set(summary)

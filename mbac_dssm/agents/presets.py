@@ -80,24 +80,26 @@ _MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, se
 _MBAC_CPU = dict(_CPU_WM_WIDTHS, reward_hidden=(128, 128), critic_hidden=(128, 128), d_y=16,
                  d_z=6, seq_len=32, traj_len=100, collect_every=100, init_steps=2500,
                  imagine_starts=256, return_norm=True, value_bound=True)
+# The agent's learning flags of docs/results.md ("the agent holds the balance"), on state and
+# pixels alike: the advantage form with a bounded location, training trajectories from random
+# states and twice the collection noise (the motor's effect stays in closed-loop data).
+_CPU_AGENT = dict(actor_objective="advantage", actor_loc_bound=5.0, collect_reset="random",
+                  expl_noise=0.6)
 MBAC_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "full"): _MBAC_FULL,
-    ("pendulum-pixels", "cpu"): dict(_MBAC_CPU, conv_channels=(16, 32, 64), batch_size=16,
+    ("pendulum-pixels", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, conv_channels=(16, 32, 64),
+                                     batch_size=16,
                                      warmup_updates=1500, env_steps=100_000, eval_every=8000,
                                      minutes=20.0),
     ("pendulum-state", "full"): dict(d_y=32, d_z=8, batch_size=128, seq_len=32, traj_len=200,
                                      collect_every=200, init_steps=10_000, warmup_updates=10_000,
                                      env_steps=100_000, eval_every=10_000, imagine_starts=0,
                                      minutes=0.0),
-    # the state agent's learning flags of docs/results.md ("the agent holds the balance"):
     # σ_x = 0.05 (a filter precise to ~1° at the top; ζ_rec keeps the initial phase's switch at
-    # the same error), the advantage form with a bounded location, training trajectories from
-    # random states and twice the collection noise (the motor's effect stays in the data)
-    ("pendulum-state", "cpu"): dict(_MBAC_CPU, batch_size=64, warmup_updates=1000,
+    # the same error) and the agent's learning flags
+    ("pendulum-state", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, batch_size=64, warmup_updates=1000,
                                     env_steps=100_000, eval_every=10_000, minutes=40.0,
-                                    obs_scale=0.05, zeta_rec=-3.08, actor_objective="advantage",
-                                    actor_loc_bound=5.0, collect_reset="random",
-                                    expl_noise=0.6),
+                                    obs_scale=0.05, zeta_rec=-3.08),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]

@@ -21,7 +21,7 @@ from tensordict import TensorDictBase
 from mbac_dssm.agents.checkpoint import load_checkpoint
 from mbac_dssm.cli import ConfigError, check_device, check_fields
 from mbac_dssm.agents.transfer import check_transferable, load_psi, transfer_payload
-from mbac_dssm.modules.world_model import MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.objectives.constraints import REWO
 from mbac_dssm.objectives.curriculum import (BayesianUpdateLoss, set_phase_lr,
                                              world_model_fisher, world_model_param_groups)
@@ -95,9 +95,10 @@ class WorldModelTrainingConfig:
     phase (docs/method.md)"""
     psi_lr_scale: float = 0.1
     """pt / bu: learning-rate scale of ψ during the initial phase"""
-    freeze_psi: bool = False
-    """pt / bu: ψ stays the base's, never trained (the Bayesian update's λ_bu → ∞ limit): only
-    the new task's encoder and decoders learn, so the target's latent space is the base's"""
+    freeze: tuple[str, ...] = ()
+    """pt / bu: parts of ψ that stay the base's, never trained (the Bayesian update's λ_bu → ∞
+    limit for them), any of z_encoder, transition, initial_net: a frozen transition pins the
+    latent coordinates, so a base agent's actor, critic and reward model read the target's z"""
     gamma_bu: float = 1.0
     """bu: γ, scale of the curriculum term"""
     zeta_bu: float = 0.3
@@ -124,7 +125,7 @@ class WorldModelTrainingConfig:
     progress: bool = True
     """show tqdm progress bars"""
 
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze_psi")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
@@ -150,8 +151,12 @@ class WorldModelTrainingConfig:
                               f"{self.seq_len}): the initial network reads the first k steps")
         if self.method != "scratch" and not self.init_from:
             raise ConfigError(f"--method {self.method} needs --init-from a base checkpoint")
-        if self.freeze_psi and self.method == "scratch":
-            raise ConfigError("--freeze-psi keeps the base's ψ: it needs --method pt or bu "
+        unknown = [part for part in self.freeze if part not in PSI_MODULES]
+        if unknown:
+            raise ConfigError(f"--freeze {' '.join(unknown)}: not a part of ψ; choose from "
+                              f"{' '.join(PSI_MODULES)}")
+        if self.freeze and self.method == "scratch":
+            raise ConfigError("--freeze keeps parts of the base's ψ: it needs --method pt or bu "
                               "and --init-from")
         if self.init_from and not Path(self.init_from).is_file():
             raise ConfigError(f"--init-from {self.init_from}: no such checkpoint")
@@ -220,10 +225,14 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     groups = world_model_param_groups(world_model, cfg.lr_model, method=cfg.method,
                                       psi_lr_scale=cfg.psi_lr_scale,
                                       lambda_bu_init=cfg.lambda_bu_init)
-    if cfg.freeze_psi:
-        for _, p in world_model.psi_named_parameters():
+    frozen = {name for name, _ in world_model.psi_named_parameters()
+              if name.split(".", 1)[0] in cfg.freeze}
+    for name, p in world_model.named_parameters():
+        if name in frozen:
             p.requires_grad_(False)
-        groups = [g for g in groups if g["name"] != "psi"]
+    for group in groups:
+        group["params"] = [p for p in group["params"] if p.requires_grad]
+    groups = [g for g in groups if g["params"]]
     optimizer = torch.optim.Adam([*groups, *extra_param_groups])
     trainer = WorldModelTrainer(loss, optimizer, curriculum=curriculum, extra_losses=extra_losses,
                                 grad_clip=cfg.grad_clip or None)

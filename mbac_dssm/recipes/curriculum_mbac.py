@@ -5,7 +5,11 @@
 2. Model-based actor-critic on the pixel pendulum with ``--method bu`` from that checkpoint: ψ is
    loaded and the Bayesian-update constraint keeps it near ψ* while the new pixel encoder and
    decoder learn (and optionally ``--agent-from`` the state agent's actor and critic; the actor
-   then keeps the state agent's ``--actor-loc-bound``, unless ``--stage-args`` names one).
+   then keeps the state agent's ``--actor-loc-bound``, unless ``--stage-args`` names one). By
+   default the base's transition stays frozen (``--freeze transition``) and REWO's initial
+   phase reconstructs through the means: the pixel agent's latent space is then the state
+   agent's, so the state agent's actor, critic and reward model act on it from the start
+   (docs/results.md, "One latent space").
 
 Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/state`` and
 ``<out>/pixels``, logged as the runs ``<name>-state`` and ``<name>-pixels`` (``<name>``: a
@@ -55,6 +59,11 @@ class Config:
     """env steps of the pixel agent"""
     pixel_minutes: float = 15.0
     """wall-time limit of the pixel agent (0: none)"""
+    freeze: tuple[str, ...] = ("transition",)
+    """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
+    thesis' bu, every part of ψ trained under the constraint)"""
+    initial_phase_means: bool = True
+    """the pixel stage's REWO initial phase reconstructs through the latents' means"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     pixel_pendulum_mbac.py flags)"""
@@ -90,7 +99,9 @@ def main(cfg: Config) -> dict:
                    agent_from=base if cfg.agent_from_base else None,
                    agent_from_reward=cfg.agent_from_base,
                    env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes,
-                   run_name=f"{name}-pixels", **common)
+                   run_name=f"{name}-pixels", **{"freeze": tuple(cfg.freeze),
+                                                 "initial_phase_means": cfg.initial_phase_means,
+                                                 **common})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
         "random_return": pixels["random_return"], "state_base_return": state["eval_return"],
