@@ -19,7 +19,7 @@ def held_out(module: torch.nn.Module):
 
     TorchRL's ``hold_out_net`` reads the first parameter's ``requires_grad`` and afterwards sets
     every parameter's to True: a frozen part behind a trainable one (a transition frozen with
-    ``--freeze-psi`` behind the reward model) would come back trainable.
+    ``--freeze transition`` behind the reward model) would come back trainable.
     """
     params = list(module.parameters())
     flags = [p.requires_grad for p in params]
