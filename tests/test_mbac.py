@@ -423,6 +423,8 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     # the pixel agent started from the state agent's actor (same latent space)
     assert summary["state_env_steps"] == 240 and summary["pixel_env_steps"] == 240
     assert {"pixel_return", "random_return", "state_base_return"} <= set(summary)
+    alignment = summary["latent_alignment"]  # the pixel z against the state z (tiny: unaligned)
+    assert alignment["linear_r2"] <= 1.0 and 0.0 <= alignment["angle_err"] <= 180.0
     assert summary["state_base_return"] == state["evals"][-1]["return_standard"]
     before = (tmp_path / "cur" / "state" / "summary.json").stat().st_mtime
     again = curriculum.main(cfg)  # finished stages are reused, not retrained

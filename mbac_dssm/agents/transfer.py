@@ -1,11 +1,16 @@
 """Moving ψ between tasks: compatibility checks, loading ψ, the payload a base checkpoint carries
-(the Fisher itself is :func:`mbac_dssm.objectives.world_model_fisher`)."""
+(the Fisher itself is :func:`mbac_dssm.objectives.world_model_fisher`), and whether a transferred
+pendulum model's latent space is its base's."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, Mapping
 
 import torch
 
+from mbac_dssm.agents.checkpoint import load_checkpoint
+from mbac_dssm.envs import make_env
+from mbac_dssm.evaluation.metrics import latent_alignment
 from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
 
 TRANSFER_FIELDS = ("d_y", "d_z", "action_dim", "k_init", "z_hidden", "transition_hidden",
@@ -57,3 +62,39 @@ def transfer_payload(world_model: MultiLevelDVBF, fisher: Mapping[str, torch.Ten
                      ) -> dict[str, Any]:
     """What a base checkpoint carries for the curriculum: ψ* and F."""
     return {"psi_star": psi_state(world_model), "fisher": {k: v.cpu() for k, v in fisher.items()}}
+
+
+def world_model_of(checkpoint: str | Path) -> tuple[MultiLevelDVBF, dict[str, Any]]:
+    """The world model a checkpoint (MBAC or sequence model) holds, in eval mode, and the
+    checkpoint."""
+    ckpt = load_checkpoint(checkpoint)
+    model = MultiLevelDVBF(WorldModelConfig.from_dict(ckpt["world_model_config"]))
+    model.load_state_dict(ckpt["world_model"])
+    return model.eval(), ckpt
+
+
+def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *,
+                       episodes: int = 8, steps: int = 100, seed: int = 1) -> dict[str, float]:
+    """:func:`~mbac_dssm.evaluation.metrics.latent_alignment` of a pendulum run's world model
+    against its base's (the run's ``init_from`` unless ``base`` is given), on ``episodes``
+    random-action episodes of ``steps`` decisions from random states in the run's env.
+
+    Raises:
+        ValueError: the run names no base and none is given.
+    """
+    model, ckpt = world_model_of(checkpoint)
+    cfg = ckpt["config"]
+    base = base or cfg.get("init_from")
+    if not base:
+        raise ValueError(f"{checkpoint} names no base (--init-from): pass one")
+    base_model, _ = world_model_of(base)
+    env = make_env(cfg["env"], action_repeat=cfg.get("action_repeat"), max_steps=steps,
+                   seed=seed, reset_mode="random")
+    try:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            played = torch.stack([env.rollout(steps) for _ in range(episodes)])
+    finally:
+        env.close()
+    obs_key = "pixels" if "pixels" in played.keys() else "observation"
+    return latent_alignment(model, base_model, played, obs_key)

@@ -20,7 +20,8 @@ Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/sta
     python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 25 --pixel-minutes 30
 
 ``<out>/summary.json`` holds the pixel agent's final 10-episode return beside the random
-policy's and the state base's.
+policy's and the state base's, and how well the pixel agent's latent space matches the state
+agent's (``latent_alignment``: :func:`mbac_dssm.agents.transfer.transfer_alignment`).
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ from typing import Literal
 
 from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.presets import mbac_defaults, with_preset
+from mbac_dssm.agents.transfer import transfer_alignment
 from mbac_dssm.cli import check_fields, error_boundary, given_flags, parse_config
 from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
 from mbac_dssm.recipes.command import RUN_ERRORS
@@ -108,6 +110,8 @@ def main(cfg: Config) -> dict:
         "method": cfg.method, "seed": cfg.seed, "pixel_env_steps": pixels["env_steps"],
         "state_env_steps": state["env_steps"],
         "wall_s": round(state["wall_s"] + pixels["wall_s"], 1),
+        # does the pixel agent's z mean the state agent's z? (the carried-over agent needs it)
+        "latent_alignment": transfer_alignment(out / "pixels" / "checkpoint.pt", base),
         "state": state, "pixels": pixels,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
