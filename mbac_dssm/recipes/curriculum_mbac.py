@@ -17,7 +17,7 @@ Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/sta
 ``summary.json``) is reused and a killed one resumed when the command is repeated::
 
     python recipes/curriculum_mbac.py --out runs/curriculum
-    python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 25 --pixel-minutes 30
+    python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 40 --pixel-minutes 20
 
 ``<out>/summary.json`` holds the pixel agent's final 10-episode return beside the random
 policy's and the state base's, and how well the pixel agent's latent space matches the state
@@ -55,11 +55,11 @@ class Config:
     MBAC-DVBF-BU)"""
     state_env_steps: int = 100_000
     """env steps of the state base"""
-    state_minutes: float = 25.0
+    state_minutes: float = 30.0
     """wall-time limit of the state base (0: none)"""
     pixel_env_steps: int = 100_000
     """env steps of the pixel agent"""
-    pixel_minutes: float = 15.0
+    pixel_minutes: float = 10.0
     """wall-time limit of the pixel agent (0: none)"""
     freeze: tuple[str, ...] = ("transition",)
     """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
