@@ -415,7 +415,8 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert pixels["config"]["init_from"].endswith("state/checkpoint.pt")
     assert pixels["config"]["method"] == "bu" and "curriculum" in pixels["model_trainer"]
     # by default the base's transition is kept (the latent space stays the state agent's)
-    assert tuple(pixels["config"]["freeze"]) == ("transition",) and pixels["config"]["initial_phase_means"]
+    pixel_cfg = pixels["config"]
+    assert tuple(pixel_cfg["freeze"]) == ("transition",) and pixel_cfg["initial_phase_means"]
     moved = [k for k, v in state["world_model"].items() if k.startswith("transition.")
              and not torch.equal(v, pixels["world_model"][k])]
     assert not moved and any(not torch.equal(v, pixels["world_model"][k])

@@ -247,8 +247,9 @@ def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
     z1 = torch.cat([z.double(), torch.ones(z.shape[0], 1, dtype=torch.float64)], dim=1)
     mapped = z1 @ fit_linear_probe(z, z_base)
     deg = 180.0 / torch.pi
-    err = lambda zz: float(_wrap(_angle(base_model.decode(zz)) - theta.flatten()).abs().mean()  # noqa: E731
-                           * deg)
+
+    def err(zz):
+        return float(_wrap(_angle(base_model.decode(zz)) - theta.flatten()).abs().mean() * deg)
     return {"identity_r2": float(1 - (z - z_base).pow(2).sum() / spread),
             "linear_r2": r2_score(mapped, z_base), "angle_err": err(z),
             "base_angle_err": err(z_base)}
