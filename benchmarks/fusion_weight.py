@@ -40,10 +40,11 @@ def main() -> None:
     x, u = ep[data.obs_key], ep["action"]
     for name in ("fresh", "pre-trained ψ"):
         torch.manual_seed(0)
-        wm = MultiLevelDVBF(WorldModelConfig(  # ψ's sizes from the base, so that ψ fits
-            obs_shape=tuple(x.shape[-3:]), conv_channels=preset["conv_channels"],
-            obs_scale=preset["obs_scale"], **{k: _sizes(wm_cfg[k]) for k in (
-                "d_y", "d_z", "k_init", "z_hidden", "transition_hidden", "init_hidden")}))
+        wm = MultiLevelDVBF(WorldModelConfig.from_dict({  # ψ's sizes from the base: ψ fits
+            **{k: wm_cfg[k] for k in ("d_y", "d_z", "k_init", "z_hidden", "transition_hidden",
+                                      "init_hidden")},
+            "obs_shape": tuple(x.shape[-3:]), "conv_channels": preset["conv_channels"],
+            "obs_scale": preset["obs_scale"]}))
         if name != "fresh":
             load_psi(wm, base["world_model"])
         with torch.no_grad():
@@ -53,10 +54,6 @@ def main() -> None:
         weight = t_scale.pow(2) / (m_scale.pow(2) + t_scale.pow(2))
         print(f"{name:14s} q_meas std {m_scale.mean():.3f}   q_trans std {t_scale.mean():.3f}   "
               f"measurement weight in the fusion {weight.mean():.3f}")
-
-
-def _sizes(v):
-    return tuple(v) if isinstance(v, list) else v
 
 
 if __name__ == "__main__":

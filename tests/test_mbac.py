@@ -212,9 +212,8 @@ def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does
 
 def test_freeze_keeps_those_parts_of_the_base_psi_through_model_and_actor_critic_updates(tmp_path):
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
-    from mbac_dssm.agents.transfer import psi_state
+    from mbac_dssm.agents.transfer import psi_state, world_model_of
     from mbac_dssm.cli import ConfigError
-    from mbac_dssm.modules.world_model import MultiLevelDVBF, WorldModelConfig
     from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
 
     _tiny_state_base(tmp_path)
@@ -226,9 +225,7 @@ def test_freeze_keeps_those_parts_of_the_base_psi_through_model_and_actor_critic
                 d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
 
     def psi_moved(name, part=""):
-        ckpt = load_checkpoint(tmp_path / name / "checkpoint.pt")
-        wm = MultiLevelDVBF(WorldModelConfig.from_dict(ckpt["world_model_config"]))
-        wm.load_state_dict(ckpt["world_model"])
+        wm, _ = world_model_of(tmp_path / name / "checkpoint.pt")
         base_psi = {k: v for k, v in base["world_model"].items() if k in psi_state(wm)
                     and k.startswith(part)}
         return max(float((psi_state(wm)[k] - v).abs().max()) for k, v in base_psi.items())
