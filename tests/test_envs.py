@@ -131,6 +131,26 @@ def test_pixels_change_with_the_angle_and_only_with_it():
     env.close()
 
 
+def test_a_pixel_env_dropped_without_close_leaves_the_others_frames_intact():
+    import gc
+
+    def pole_moves(env):
+        env.reset()
+        frames = []
+        for theta in (0.0, 1.0):
+            env.sim.physics.data.qpos[0] = theta
+            env.sim.physics.forward()
+            frames.append(env.sim.pixels().astype(np.int32))
+        return (np.abs(frames[0] - frames[1]).sum(axis=0) > 60).sum() >= 15
+
+    first, second = make_env("pendulum-pixels", seed=0), make_env("pendulum-pixels", seed=1)
+    assert pole_moves(first) and pole_moves(second)
+    del first  # no close(): the garbage collector frees its renderer
+    gc.collect()
+    assert pole_moves(second)  # was a constant frame: the first's GL objects freed on its context
+    second.close()
+
+
 def test_cartpole_reset_modes_start_upright_or_hanging():
     up = make_env("cartpole-state", seed=0, reset_mode="upright").reset()["observation"]
     down = make_env("cartpole-state", seed=0).reset()["observation"]

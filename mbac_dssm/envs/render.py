@@ -109,6 +109,7 @@ class FastRenderer:
         return np.ascontiguousarray(self._hwc[::-1].transpose(2, 0, 1))
 
     def close(self) -> None:
+        """Free the ``MjrContext`` on its own GL context, then the GL context (idempotent)."""
         if self._context is not None:
             self._gl.make_current()
             self._context.free()
@@ -116,3 +117,14 @@ class FastRenderer:
         if self._gl is not None:
             self._gl.free()
             self._gl = None
+
+    def __del__(self) -> None:
+        # Left to the garbage collector, the GL context may go first and the MjrContext's
+        # textures and framebuffers are then deleted by id on whatever context is current:
+        # another renderer's, whose frames turn blank (measured: a second pixel env rendered a
+        # constant frame once the first was dropped without close()). Close in order instead.
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 -- at interpreter exit the GL library may be gone
+            pass
+
