@@ -105,3 +105,27 @@ def test_initial_phase_means_reconstructs_through_the_means_until_the_main_phase
     torch.testing.assert_close(td["posterior", "z"], z_mean)
     means.rewo._initial_phase.fill_(False)  # main phase: draws again
     assert means(batch.clone())["rec"] != means(batch.clone())["rec"]
+
+
+def test_initial_phase_measurement_adds_the_measurement_path_to_the_initial_phase_only():
+    from tensordict import TensorDict
+
+    from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+    from mbac_dssm.objectives import DVBFLoss
+
+    wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_y=4, d_z=3))
+    batch = TensorDict(observation=torch.randn(4, 10, 2), action=torch.rand(4, 10, 1) * 2 - 1,
+                       batch_size=[4, 10])
+    loss = DVBFLoss(wm, REWO(zeta_rec=-1e9, lambda_init=10.0), initial_phase_means=True,
+                    initial_phase_measurement=True)
+    out = loss(batch.clone())
+    exact = wm.elbo(batch["observation"], batch["action"], sample_latents=False,
+                    measurement_rec=True).terms
+    torch.testing.assert_close(out["rec"], exact.rec)  # REWO reads the fused reconstruction
+    torch.testing.assert_close(out["rec_meas"], exact.rec_meas)
+    torch.testing.assert_close(out["loss_rec"], exact.rec + exact.rec_meas)
+    assert loss.update_constraints(out) is False and float(loss.rewo.rec.ma) != 0
+    loss.rewo._initial_phase.fill_(False)  # main phase: the bound alone
+    out = loss(batch.clone())
+    assert "rec_meas" not in out.keys()
+    torch.testing.assert_close(out["loss_rec"], out["rec"] * loss.rewo.lambda_rec)

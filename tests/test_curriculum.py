@@ -114,6 +114,10 @@ def test_initial_phase_learning_rates_follow_the_method_then_reset():
     assert initial_lr_scales("scratch", psi_lr_scale=0.1, lambda_bu_init=4.0) == (1.0, 1.0)
     assert initial_lr_scales("pt", psi_lr_scale=0.1, lambda_bu_init=4.0) == (0.1, 1.0)
     assert initial_lr_scales("bu", psi_lr_scale=0.1, lambda_bu_init=4.0) == (0.1, 4.0)
+    assert initial_lr_scales("bu", psi_lr_scale=0.1, lambda_bu_init=4.0, new_lr_scale=1.0
+                             ) == (0.1, 1.0)  # --new-lr-scale replaces the thesis' λ_bu^init
+    assert initial_lr_scales("scratch", psi_lr_scale=0.1, lambda_bu_init=4.0,
+                             new_lr_scale=0.5) == (1.0, 1.0)  # scratch has no initial scaling
     with pytest.raises(ValueError, match="scratch"):
         initial_lr_scales("finetune", psi_lr_scale=0.1, lambda_bu_init=1.0)
     opt = torch.optim.Adam(world_model_param_groups(wm, 1e-3, method="bu", psi_lr_scale=0.1,

@@ -414,6 +414,8 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     # by default the base's transition is kept (the latent space stays the state agent's)
     pixel_cfg = pixels["config"]
     assert tuple(pixel_cfg["freeze"]) == ("transition",) and pixel_cfg["initial_phase_means"]
+    assert pixel_cfg["initial_phase_measurement"]
+    assert not state["config"]["initial_phase_measurement"]  # the pixel stage's only
     moved = [k for k, v in state["world_model"].items() if k.startswith("transition.")
              and not torch.equal(v, pixels["world_model"][k])]
     assert not moved and any(not torch.equal(v, pixels["world_model"][k])

@@ -129,7 +129,8 @@ def test_psi_is_the_z_encoder_transition_and_initial_network():
 def test_elbo_terms_are_finite_scalars_and_backpropagate_into_psi():
     wm = small()
     terms = wm.elbo_terms(torch.randn(4, 6, 2), torch.rand(4, 6, 1))
-    assert all(t.dim() == 0 and torch.isfinite(t) for t in terms)
+    assert terms.rec_meas is None  # only when asked for
+    assert all(t.dim() == 0 and torch.isfinite(t) for t in terms[:3])
     terms.rec.backward()  # the reconstruction goes through z: ψ gets gradient
     assert all(p.grad is not None and p.grad.abs().sum() > 0
                for n, p in wm.psi_named_parameters() if "initial_net" in n or "z_encoder" in n)
@@ -241,3 +242,42 @@ def test_latent_alignment_is_one_for_the_base_itself_and_low_for_a_foreign_laten
     assert same["angle_err"] == pytest.approx(same["base_angle_err"])
     foreign = latent_alignment(small(d_y=4, d_z=3), base, episodes, "observation")
     assert foreign["identity_r2"] < 0.5 and foreign["linear_r2"] <= 1.0
+
+
+def test_measurement_reconstruction_skips_the_fusion_and_the_transition():
+    wm = small(d_y=4, d_z=3)
+    x, u = torch.randn(4, 6, 2), torch.rand(4, 6, 1)
+    terms = wm.elbo(x, u, sample_latents=False, measurement_rec=True).terms
+    assert terms.rec == wm.elbo(x, u, sample_latents=False).terms.rec  # the bound is unchanged
+    # by hand: x -> y (mean) -> q_meas(z | y) mean -> y-decoder mean -> x-decoder, Gaussian NLL
+    z = wm.z_encoder(wm.encode(x).loc)[0]
+    x_hat = wm.x_decoder(wm.y_decoder(z)[0])
+    sigma = wm.config.obs_scale
+    nll = (0.5 * ((x - x_hat) / sigma) ** 2 + torch.log(torch.tensor(sigma))
+           + 0.5 * torch.log(torch.tensor(2 * torch.pi))).sum(-1).mean()
+    torch.testing.assert_close(terms.rec_meas, nll)
+    terms.rec_meas.backward()  # neither the transition nor the initial network takes part
+    assert all(p.grad is None for n, p in wm.named_parameters()
+               if n.split(".")[0] in ("transition", "initial_net"))
+    assert all(p.grad is not None for p in wm.y_encoder.parameters())
+
+
+def test_a_sharp_transition_starves_the_frame_encoder_and_the_measurement_path_feeds_it():
+    # the curriculum's pixel stage: the base's frozen transition (σ ≈ 0.01) fused with a fresh,
+    # vague measurement (σ ≈ 1) leaves the y-encoder a sliver of the gradient
+    torch.manual_seed(0)
+    wm = small(d_y=4, d_z=3)
+    with torch.no_grad():
+        wm.transition.net[-1].bias[3:].fill_(-8.0)
+        wm.z_encoder.net[-1].bias[3:].fill_(2.0)
+    x, u = torch.randn(8, 12, 2), torch.rand(8, 12, 1)
+    out = wm.filter(x, u, sample_latents=False)
+    assert (out.prior_scale[:, 1:] < 0.01).all() and (wm.z_encoder(out.y)[1] > 1).all()
+
+    def encoder_grad(measurement):
+        wm.zero_grad()
+        terms = wm.elbo(x, u, sample_latents=False, measurement_rec=measurement).terms
+        (terms.rec + (terms.rec_meas if measurement else 0)).backward()
+        return torch.cat([p.grad.flatten() for p in wm.y_encoder.parameters()]).norm()
+
+    assert encoder_grad(True) > 3 * encoder_grad(False)  # 5× here

@@ -93,8 +93,15 @@ class WorldModelTrainingConfig:
     initial_phase_means: bool = False
     """reconstruct through the latents' means during REWO's initial phase, draws in the main
     phase (docs/method.md)"""
+    initial_phase_measurement: bool = False
+    """during REWO's initial phase, also reconstruct through the measurement q_meas(z | y) alone,
+    without the fusion (docs/method.md): the frame encoder's whole gradient when a sharp, frozen
+    transition would leave it a few per cent"""
     psi_lr_scale: float = 0.1
     """pt / bu: learning-rate scale of ψ during the initial phase"""
+    new_lr_scale: float | None = None
+    """pt / bu: learning-rate scale of the new parts (y-encoder, decoders) during the initial
+    phase (default: the thesis' λ_bu^init for bu, 1 for pt)"""
     freeze: tuple[str, ...] = ()
     """pt / bu: parts of ψ that stay the base's, never trained (the Bayesian update's λ_bu → ∞
     limit for them), any of z_encoder, transition, initial_net: a frozen transition pins the
@@ -125,7 +132,8 @@ class WorldModelTrainingConfig:
     progress: bool = True
     """show tqdm progress bars"""
 
-    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze")
+    ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
+                                                "initial_phase_measurement", "new_lr_scale")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
@@ -135,7 +143,7 @@ class WorldModelTrainingConfig:
         return dict(non_negative=("seed", "grad_clip", "gamma_bu", "nu_bu", "nu_rec",
                                   "lambda_bu_init", "zeta_bu"),
                     positive=("obs_scale", "lr_model", "tau1", "tau2", "lambda_rec_init",
-                              "psi_lr_scale"),
+                              "psi_lr_scale", "new_lr_scale"),
                     unit=(), open_unit=("ma_rate",))
 
     def validate(self) -> None:
@@ -210,7 +218,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
         load_psi(world_model, base["world_model"])
     rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
                 ma_rate=cfg.ma_rate).to(cfg.device)
-    loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means)
+    loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
+                    initial_phase_measurement=cfg.initial_phase_measurement)
     loss.set_keys(observation=obs_key)
     curriculum = None
     if cfg.method == "bu":
@@ -224,7 +233,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
                                         tau2=cfg.tau2, ma_rate=cfg.ma_rate).to(cfg.device)
     groups = world_model_param_groups(world_model, cfg.lr_model, method=cfg.method,
                                       psi_lr_scale=cfg.psi_lr_scale,
-                                      lambda_bu_init=cfg.lambda_bu_init)
+                                      lambda_bu_init=cfg.lambda_bu_init,
+                                      new_lr_scale=cfg.new_lr_scale)
     frozen = {name for name, _ in world_model.psi_named_parameters()
               if name.split(".", 1)[0] in cfg.freeze}
     for name, p in world_model.named_parameters():

@@ -156,6 +156,9 @@ class ELBOTerms(NamedTuple):
     """``KL(q(z_t | .) || q_trans(z_t | z_{t-1}, u_{t-1}))``, against N(0, I) at t = 1"""
     kl_y: torch.Tensor
     """``KL(q(y_t | x_t) || p(y_t | z_t))``"""
+    rec_meas: torch.Tensor | None = None
+    """``-log p(x_t | ŷ_t)`` with ``ŷ_t ~ p(y_t | z_t)``, ``z_t ~ q_meas(z_t | y_t)`` alone (no
+    fusion, no transition): only when :meth:`MultiLevelDVBF.elbo` is asked for it"""
 
 
 class ELBO(NamedTuple):
@@ -386,7 +389,8 @@ class MultiLevelDVBF(nn.Module):
         return Report(truth, prediction, prediction - truth)
 
     # -- the loss terms -----------------------------------------------------------------------
-    def elbo(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True) -> ELBO:
+    def elbo(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
+             measurement_rec: bool = False) -> ELBO:
         """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step, and the
         posterior latents they were computed on.
 
@@ -395,6 +399,8 @@ class MultiLevelDVBF(nn.Module):
         ``p(y | z)`` also serving as the auxiliary reverse model of ``q(y | x)``, ``-(rec + kl_z +
         kl_y)`` is a lower bound of ``log p(x_{1:T} | u_{1:T}) / T`` (docs/method.md).
         ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate).
+        ``measurement_rec=True`` also reconstructs through the measurement alone, ``x → y →
+        z ~ q_meas(z | y) → ŷ → x̂`` (:attr:`ELBOTerms.rec_meas`; not part of the bound).
         """
         target = self.preprocess(x)  # once: filter's own preprocess is then a no-op
         out = self.filter(target, action, sample_latents=sample_latents)
@@ -402,11 +408,21 @@ class MultiLevelDVBF(nn.Module):
         y_hat = sample(y_hat_loc, y_hat_scale) if sample_latents else y_hat_loc
         x_loc = self.x_decoder(y_hat)
         rec = gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims)
+        rec_meas = self._measurement_rec(target, out.y, sample_latents) if measurement_rec else None
         kl_y = kl_diag_gaussians(out.y_loc, out.y_scale, y_hat_loc, y_hat_scale)
         kl_z = torch.cat([kl_to_standard_normal(out.z_loc[:, :1], out.z_scale[:, :1]),
                           kl_diag_gaussians(out.z_loc[:, 1:], out.z_scale[:, 1:],
                                             out.prior_loc[:, 1:], out.prior_scale[:, 1:])], dim=1)
-        return ELBO(ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean()), out.z)
+        return ELBO(ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean(), rec_meas), out.z)
+
+    def _measurement_rec(self, target: torch.Tensor, y: torch.Tensor, sample_latents: bool
+                         ) -> torch.Tensor:
+        """Mean NLL of ``target`` reconstructed through ``q_meas(z | y)`` alone (every step)."""
+        m_loc, m_scale = self.z_encoder(y)
+        z = sample(m_loc, m_scale) if sample_latents else m_loc
+        y_loc, y_scale = self.y_decoder(z)
+        x_loc = self.x_decoder(sample(y_loc, y_scale) if sample_latents else y_loc)
+        return gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims).mean()
 
     def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
                    return_latents: bool = False) -> ELBOTerms | ELBO:

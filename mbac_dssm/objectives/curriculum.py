@@ -216,8 +216,8 @@ class BayesianUpdateLoss(LossModule):
 
 
 # -- the initial phase's parameter groups -------------------------------------------------------
-def initial_lr_scales(method: str, *, psi_lr_scale: float, lambda_bu_init: float
-                      ) -> tuple[float, float]:
+def initial_lr_scales(method: str, *, psi_lr_scale: float, lambda_bu_init: float,
+                      new_lr_scale: float | None = None) -> tuple[float, float]:
     """``(ψ scale, new-parts scale)`` of the learning rate during REWO's initial phase.
 
     * ``scratch``: ``(1, 1)``;
@@ -225,24 +225,28 @@ def initial_lr_scales(method: str, *, psi_lr_scale: float, lambda_bu_init: float
     * ``bu``: ``(psi_lr_scale, λ_bu^init)`` -- only a small share of the reconstruction gradient
       reaches ψ and the new parts' learning rate is scaled by λ_bu^init (end of §3.2.2, §4.2.1).
 
-    After the initial phase every group uses the base learning rate.
+    ``new_lr_scale``, when given, replaces the new parts' scale of ``pt`` and ``bu``. After the
+    initial phase every group uses the base learning rate.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {list(METHODS)}")
     if method == "scratch":
         return 1.0, 1.0
+    if new_lr_scale is not None:
+        return float(psi_lr_scale), float(new_lr_scale)
     return float(psi_lr_scale), (float(lambda_bu_init) if method == "bu" else 1.0)
 
 
 def world_model_param_groups(world_model, lr: float, *, method: str = "scratch",
-                             psi_lr_scale: float = 0.1, lambda_bu_init: float = 1.0
-                             ) -> list[dict]:
+                             psi_lr_scale: float = 0.1, lambda_bu_init: float = 1.0,
+                             new_lr_scale: float | None = None) -> list[dict]:
     """Adam parameter groups ``psi`` and ``task`` with their initial-phase learning rates.
 
     Each group remembers its ``base_lr`` and ``initial_scale``; :func:`set_phase_lr` switches.
     """
     psi_scale, new_scale = initial_lr_scales(method, psi_lr_scale=psi_lr_scale,
-                                             lambda_bu_init=lambda_bu_init)
+                                             lambda_bu_init=lambda_bu_init,
+                                             new_lr_scale=new_lr_scale)
     return [
         {"params": [p for _, p in world_model.psi_named_parameters()], "name": "psi",
          "base_lr": lr, "initial_scale": psi_scale, "lr": lr * psi_scale},

@@ -22,7 +22,9 @@ class DVBFLoss(LossModule):
       where ``(w_rec, w_kl)`` is ``(1, 0)`` in REWO's initial phase and ``(λ_rec, 1)`` after;
       their sum is the objective to minimise;
     * detached diagnostics: ``rec`` (the reconstruction NLL, nats per step), ``kl_z``, ``kl_y``,
-      ``neg_elbo`` (``rec + kl_z + kl_y``), ``lambda_rec``, ``initial_phase``.
+      ``neg_elbo`` (``rec + kl_z + kl_y``), ``lambda_rec``, ``initial_phase``, and, with
+      ``initial_phase_measurement`` during the initial phase only, ``rec_meas`` (the
+      reconstruction through q_meas alone).
 
     Call :meth:`update_constraints` with the output after each optimiser step (Algorithm 2,
     lines 4-8 and 13).
@@ -40,6 +42,13 @@ class DVBFLoss(LossModule):
             main phase switches on start at ~10⁸ nats (measured on pixels); with means the
             scales keep their initial values until the KLs can shape them. Draws again in the
             main phase.
+        initial_phase_measurement: in REWO's initial phase, add to the reconstruction the one
+            through the measurement alone, ``x → y → q_meas(z | y) → x̂`` (``rec_meas``). When the
+            transition is the base's and much sharper than the fresh measurement (a frozen
+            transition: σ ≈ 0.013 against the z-encoder's ≈ 0.8), the fusion gives the frame
+            encoder ~3 % of the latent and its gradient; this term gives it all of it, while the
+            shared y-decoder keeps both paths in one coordinate system. REWO's threshold is still
+            read on the fused ``rec``; the main phase drops the term.
 
     Example:
         >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
@@ -70,11 +79,12 @@ class DVBFLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, world_model: MultiLevelDVBF, rewo: REWO, *,
-                 initial_phase_means: bool = False):
+                 initial_phase_means: bool = False, initial_phase_measurement: bool = False):
         super().__init__()
         self.world_model = world_model
         self.rewo = rewo
         self.initial_phase_means = bool(initial_phase_means)
+        self.initial_phase_measurement = bool(initial_phase_measurement)
         if world_model.config.pixels:
             self.set_keys(observation="pixels")
 
@@ -88,12 +98,16 @@ class DVBFLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         x = tensordict.get(self.tensor_keys.observation)
         u = tensordict.get(self.tensor_keys.action)
-        sample = not (self.initial_phase_means and self.rewo.initial_phase)
-        terms, z = self.world_model.elbo_terms(x, u, sample_latents=sample, return_latents=True)
+        initial = self.rewo.initial_phase
+        measurement = self.initial_phase_measurement and initial
+        terms, z = self.world_model.elbo(x, u, sample_latents=not (self.initial_phase_means
+                                                                   and initial),
+                                         measurement_rec=measurement)
         tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
-        return TensorDict({
-            "loss_rec": w_rec * terms.rec,
+        rec = terms.rec + terms.rec_meas if measurement else terms.rec
+        out = TensorDict({
+            "loss_rec": w_rec * rec,
             "loss_kl_z": w_kl * terms.kl_z,
             "loss_kl_y": w_kl * terms.kl_y,
             "rec": terms.rec.detach(),
@@ -101,8 +115,11 @@ class DVBFLoss(LossModule):
             "kl_y": terms.kl_y.detach(),
             "neg_elbo": (terms.rec + terms.kl_z + terms.kl_y).detach(),
             "lambda_rec": torch.tensor(self.rewo.lambda_rec),
-            "initial_phase": torch.tensor(self.rewo.initial_phase),
+            "initial_phase": torch.tensor(initial),
         }, batch_size=[])
+        if measurement:
+            out["rec_meas"] = terms.rec_meas.detach()
+        return out
 
     def update_constraints(self, loss_td: TensorDictBase) -> bool:
         """Feed this step's reconstruction error to REWO; ``True`` when the main phase begins."""

@@ -66,6 +66,10 @@ class Config:
     thesis' bu, every part of ψ trained under the constraint)"""
     initial_phase_means: bool = True
     """the pixel stage's REWO initial phase reconstructs through the latents' means"""
+    initial_phase_measurement: bool = True
+    """the pixel stage's REWO initial phase also reconstructs through the measurement q_meas(z |
+    y) alone (--initial-phase-measurement of the MBAC recipe): the frozen transition's sharp
+    prediction leaves the fresh frame encoder a few per cent of the fused latent"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     pixel_pendulum_mbac.py flags)"""
@@ -103,6 +107,8 @@ def main(cfg: Config) -> dict:
                    env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes,
                    run_name=f"{name}-pixels", **{"freeze": tuple(cfg.freeze),
                                                  "initial_phase_means": cfg.initial_phase_means,
+                                                 "initial_phase_measurement":
+                                                     cfg.initial_phase_measurement,
                                                  **common})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
