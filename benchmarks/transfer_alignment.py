@@ -41,6 +41,7 @@ def main() -> None:
     print(f"  best affine map z → z_base, R²: {out['linear_r2']:.3f}")
     print(f"  angle read by the base's decoder, mean |error|: {out['angle_err']:.1f}° from z, "
           f"{out['base_angle_err']:.1f}° from z_base")
+    print(f"  y means at the frame encoder's Tanh bounds: {out['y_saturation']:.1%}")
 
 
 if __name__ == "__main__":

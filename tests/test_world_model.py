@@ -242,6 +242,12 @@ def test_latent_alignment_is_one_for_the_base_itself_and_low_for_a_foreign_laten
     assert same["angle_err"] == pytest.approx(same["base_angle_err"])
     foreign = latent_alignment(small(d_y=4, d_z=3), base, episodes, "observation")
     assert foreign["identity_r2"] < 0.5 and foreign["linear_r2"] <= 1.0
+    assert same["y_saturation"] < 0.1
+    saturated = small(d_y=4, d_z=3)
+    with torch.no_grad():  # a y-encoder head driven far past the Tanh's bounds
+        saturated.y_encoder.net[-1].weight.mul_(100.0)
+        saturated.y_encoder.net[-1].bias[:4].fill_(50.0)
+    assert latent_alignment(saturated, base, episodes, "observation")["y_saturation"] > 0.9
 
 
 def test_measurement_reconstruction_skips_the_fusion_and_the_transition():

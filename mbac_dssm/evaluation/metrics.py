@@ -231,7 +231,10 @@ def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
     * ``linear_r2``: the R² of the best affine map z → z_base (fitted and scored on the same
       steps): the base's information in z, whatever its coordinates;
     * ``angle_err``: the mean |angle| error in degrees of the base's decoder reading z, and
-      ``base_angle_err`` the same for z_base (the floor).
+      ``base_angle_err`` the same for z_base (the floor);
+    * ``y_saturation``: the share of the target's y means at the y-encoder's Tanh bounds
+      (|y| > 0.99): near 1, every frame gives the same y and nothing reaches the latent space
+      (the failure of a frame encoder whose Tanh saturated early in training).
 
     Args:
         episodes: ``[N, L]`` with ``obs_key``, ``"action"`` and ``"physics_state"`` (θ first).
@@ -240,7 +243,8 @@ def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
     theta = episodes.get("physics_state")[..., 0].float()
     state_obs = torch.stack([theta.cos(), theta.sin()], dim=-1)
     action = episodes.get("action")
-    z = world_model.filter(episodes.get(obs_key), action, sample_latents=False).z_loc
+    out = world_model.filter(episodes.get(obs_key), action, sample_latents=False)
+    z, saturation = out.z_loc, float((out.y_loc.abs() > 0.99).float().mean())
     z_base = base_model.filter(state_obs, action, sample_latents=False).z_loc
     z, z_base, theta = z[:, skip:].flatten(0, 1), z_base[:, skip:].flatten(0, 1), theta[:, skip:]
     spread = (z_base - z_base.mean(0)).pow(2).sum()
@@ -252,4 +256,4 @@ def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
         return float(_wrap(_angle(base_model.decode(zz)) - theta.flatten()).abs().mean() * deg)
     return {"identity_r2": float(1 - (z - z_base).pow(2).sum() / spread),
             "linear_r2": r2_score(mapped, z_base), "angle_err": err(z),
-            "base_angle_err": err(z_base)}
+            "base_angle_err": err(z_base), "y_saturation": saturation}
