@@ -7,7 +7,8 @@
    decoder learn (and optionally ``--agent-from`` the state agent's actor and critic; the actor
    then keeps the state agent's ``--actor-loc-bound``, unless ``--stage-args`` names one). By
    default the base's transition stays frozen (``--freeze transition``) and REWO's initial
-   phase reconstructs through the means: the pixel agent's latent space is then the state
+   phase reconstructs through the means, and through the measurement q_meas(z | y) alone as
+   well (``--initial-phase-measurement``): the pixel agent's latent space is then the state
    agent's, so the state agent's actor, critic and reward model act on it from the start
    (docs/results.md, "One latent space").
 
