@@ -127,4 +127,3 @@ class FastRenderer:
             self.close()
         except Exception:  # noqa: BLE001 -- at interpreter exit the GL library may be gone
             pass
-
