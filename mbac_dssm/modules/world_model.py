@@ -420,8 +420,7 @@ class MultiLevelDVBF(nn.Module):
         """Mean NLL of ``target`` reconstructed through ``q_meas(z | y)`` alone (every step)."""
         m_loc, m_scale = self.z_encoder(y)
         z = sample(m_loc, m_scale) if sample_latents else m_loc
-        y_loc, y_scale = self.y_decoder(z)
-        x_loc = self.x_decoder(sample(y_loc, y_scale) if sample_latents else y_loc)
+        x_loc = self.decode(z, sample_y=sample_latents)
         return gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims).mean()
 
     def elbo_terms(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
