@@ -405,7 +405,8 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
             "--eval-episodes 1 --final-episodes 1 --batch-size 4 --seq-len 8 --d-y 4 --d-z 3 "
             "--conv-channels 8 8 8 --fisher-batches 1")
     cfg = curriculum.Config(out=str(tmp_path / "cur"), state_env_steps=240, pixel_env_steps=240,
-                            stage_args=tiny, threads=1, progress=False, preset="cpu")
+                            stage_args=tiny, pixel_args="--collect-every 3", threads=1,
+                            progress=False, preset="cpu")
     summary = curriculum.main(cfg)
     state = load_checkpoint(tmp_path / "cur" / "state" / "checkpoint.pt")
     pixels = load_checkpoint(tmp_path / "cur" / "pixels" / "checkpoint.pt")
@@ -416,6 +417,7 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert tuple(pixel_cfg["freeze"]) == ("transition",) and pixel_cfg["initial_phase_means"]
     assert pixel_cfg["initial_phase_measurement"]
     assert not state["config"]["initial_phase_measurement"]  # the pixel stage's only
+    assert (state["config"]["collect_every"], pixel_cfg["collect_every"]) == (2, 3)  # --pixel-args
     moved = [k for k, v in state["world_model"].items() if k.startswith("transition.")
              and not torch.equal(v, pixels["world_model"][k])]
     assert not moved and any(not torch.equal(v, pixels["world_model"][k])
@@ -430,6 +432,23 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     again = curriculum.main(cfg)  # finished stages are reused, not retrained
     assert again["pixel_return"] == summary["pixel_return"]
     assert (tmp_path / "cur" / "state" / "summary.json").stat().st_mtime == before
+
+
+@pytest.mark.parametrize("flag, value", [("--stage-args", "--seed 3"),
+                                         ("--stage-args", "--env pendulum-pixels"),
+                                         ("--pixel-args", "--minutes 5"),
+                                         ("--pixel-args", "--run-name x")])
+def test_curriculum_refuses_stage_flags_it_sets_itself_before_any_stage_runs(tmp_path, capsys,
+                                                                             flag, value):
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    out = tmp_path / "cur"
+    with pytest.raises(SystemExit) as exit_:
+        curriculum.cli(["--out", str(out), flag, value, "--no-progress"])
+    assert exit_.value.code == 2
+    named = "--" + value.split()[0].lstrip("-")
+    assert f"{flag} may not name {named}" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_expl_epsilon_replaces_that_share_of_collected_actions_with_uniform_kicks(tmp_path):

@@ -19,6 +19,12 @@ Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/sta
 
     python recipes/curriculum_mbac.py --out runs/curriculum
     python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 40 --pixel-minutes 20
+    python recipes/curriculum_mbac.py --out runs/curriculum --pixel-minutes 60 \
+        --pixel-args "--collect-every 60"   # 100k pixel env steps in an hour on one core
+
+``--stage-args`` go to both stages, ``--pixel-args`` to the pixel stage alone (after
+``--stage-args``); neither may name what the curriculum sets itself (``--env``, ``--seed``,
+``--env-steps``, ``--minutes``, ...: use its own flags).
 
 ``<out>/summary.json`` holds the pixel agent's final 10-episode return beside the random
 policy's and the state base's, and how well the pixel agent's latent space matches the state
@@ -35,7 +41,7 @@ from typing import Literal
 from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.presets import mbac_defaults, with_preset
 from mbac_dssm.agents.transfer import transfer_alignment
-from mbac_dssm.cli import check_fields, error_boundary, given_flags, parse_config
+from mbac_dssm.cli import ConfigError, check_fields, error_boundary, given_flags, parse_config
 from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
 from mbac_dssm.recipes.command import RUN_ERRORS
 
@@ -74,6 +80,9 @@ class Config:
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     pixel_pendulum_mbac.py flags)"""
+    pixel_args: str = ""
+    """further MBAC flags for the pixel stage alone, after --stage-args, e.g. "--collect-every
+    60" (fewer updates per decision, so that 100k pixel env steps fit into --pixel-minutes 60)"""
     threads: int | None = None
     """CPU threads for torch (default: torch's choice, the machine's cores)"""
     progress: bool = True
@@ -89,10 +98,26 @@ def stage(folder: Path, **values) -> dict:
     return mbac.main(with_preset(MBACConfig, mbac_defaults, out=str(folder), **values))
 
 
+OWN_FIELDS = ("env", "method", "init_from", "agent_from", "agent_from_reward", "env_steps",
+              "minutes", "out", "seed", "preset", "threads", "progress")
+"""MBAC fields the curriculum sets itself (its own flags name them)"""
+
+
+def stage_flags(argv: str, flag: str, own: tuple[str, ...] = OWN_FIELDS) -> dict:
+    """``{field: value}`` of the MBAC flags in ``argv``; refuses the fields the curriculum sets."""
+    values = given_flags(MBACConfig, shlex.split(argv))
+    owned = sorted(f"--{k.replace('_', '-')}" for k in values if k in own)
+    if owned:
+        raise ConfigError(f"{flag} may not name {', '.join(owned)}: the curriculum sets them "
+                          f"(use its own flags, e.g. --seed, --pixel-env-steps, --pixel-minutes)")
+    return values
+
+
 def main(cfg: Config) -> dict:
     out = Path(cfg.out)
     common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress,
-                  **given_flags(MBACConfig, shlex.split(cfg.stage_args)))
+                  **stage_flags(cfg.stage_args, "--stage-args"))
+    pixel_only = stage_flags(cfg.pixel_args, "--pixel-args", (*OWN_FIELDS, "run_name"))
     name = common.pop("run_name", None) or out.name  # the stages log as <name>-state, -pixels
     # 1. the base task: raw-state pendulum
     state = stage(out / "state", env="pendulum-state", env_steps=cfg.state_env_steps,
@@ -110,7 +135,7 @@ def main(cfg: Config) -> dict:
                                                  "initial_phase_means": cfg.initial_phase_means,
                                                  "initial_phase_measurement":
                                                      cfg.initial_phase_measurement,
-                                                 **common})
+                                                 **common, **pixel_only})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
         "random_return": pixels["random_return"], "state_base_return": state["eval_return"],
