@@ -237,6 +237,12 @@ def test_freeze_keeps_those_parts_of_the_base_psi_through_model_and_actor_critic
     assert psi_moved("free") > 1e-4  # pt trains ψ (slowly) ...
     assert psi_moved("frozen") == 0.0  # ... frozen, not one actor-critic step made it trainable
     assert psi_moved("transition", "transition") == 0.0 < psi_moved("transition", "z_encoder")
+    # the action gain trains beside the frozen transition (a task parameter, outside ψ)
+    mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "gain"),
+                          freeze=("transition",), action_gain=True, **tiny))
+    assert psi_moved("gain", "transition") == 0.0
+    gained, _ = world_model_of(tmp_path / "gain" / "checkpoint.pt")
+    assert gained.log_action_gain is not None and float(gained.log_action_gain.abs()) > 0
     with pytest.raises(ConfigError, match="--freeze keeps"):
         mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "x"),
                               **{**tiny, "method": "scratch", "init_from": None,

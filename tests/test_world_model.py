@@ -287,3 +287,32 @@ def test_a_sharp_transition_starves_the_frame_encoder_and_the_measurement_path_f
         return torch.cat([p.grad.flatten() for p in wm.y_encoder.parameters()]).norm()
 
     assert encoder_grad(True) > 3 * encoder_grad(False)  # 5× here
+
+
+def test_the_action_gain_scales_what_the_transition_reads_and_learns_a_weaker_motor():
+    plain = small(d_z=3)
+    assert plain.log_action_gain is None and plain.action_gain() is None
+    wm = small(d_z=3, action_gain=True)
+    wm.load_state_dict({**plain.state_dict(), "log_action_gain": torch.zeros(1)})
+    names = dict(wm.task_named_parameters())
+    assert "log_action_gain" in names and "log_action_gain" not in dict(wm.psi_named_parameters())
+    z, u = torch.randn(64, 3), torch.rand(64, 1) * 2 - 1
+    assert torch.equal(wm.latent_transition(z, u)[0], plain.transition(z, u)[0])  # g = 1 at start
+    with torch.no_grad():
+        wm.log_action_gain.fill_(torch.log(torch.tensor(0.5)))
+    for a, b in zip(wm.latent_transition(z, u), plain.transition(z, 0.5 * u)):
+        torch.testing.assert_close(a, b)
+    assert torch.equal(wm.transition_step(z, u, sample_next=False).loc,
+                       wm.latent_transition(z, u)[0])  # imagination reads the gain too
+    # a heavier body: the same transition driven by half the torque. With the transition frozen,
+    # maximising the likelihood of its next states recovers g = 0.5 from g = 1.
+    with torch.no_grad():
+        z_next = plain.transition_step(z, 0.5 * u, sample_next=False).loc
+        wm.log_action_gain.zero_()
+    wm.transition.requires_grad_(False)
+    opt = torch.optim.Adam([wm.log_action_gain], lr=0.05)
+    for _ in range(300):
+        loc, scale = wm.latent_transition(z, u)
+        nll = (((z_next - loc) / scale) ** 2).mean()
+        opt.zero_grad(), nll.backward(), opt.step()
+    assert abs(float(wm.action_gain()) - 0.5) < 0.02

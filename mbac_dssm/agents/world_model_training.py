@@ -106,6 +106,10 @@ class WorldModelTrainingConfig:
     """pt / bu: parts of ψ that stay the base's, never trained (the Bayesian update's λ_bu → ∞
     limit for them), any of z_encoder, transition, initial_net: a frozen transition pins the
     latent coordinates, so a base agent's actor, critic and reward model read the target's z"""
+    action_gain: bool = False
+    """learn a task-specific gain on the action the transition reads (z' from z and g ⊙ u, g
+    initialised to 1, outside ψ and the constraint): with --freeze transition a heavier body
+    keeps the base's dynamics and latent coordinates, and g learns the weaker torque"""
     gamma_bu: float = 1.0
     """bu: γ, scale of the curriculum term"""
     zeta_bu: float = 0.3
@@ -133,7 +137,8 @@ class WorldModelTrainingConfig:
     """show tqdm progress bars"""
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
-                                                "initial_phase_measurement", "new_lr_scale")
+                                                "initial_phase_measurement", "new_lr_scale",
+                                                "action_gain")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
@@ -179,7 +184,7 @@ class WorldModelTrainingConfig:
             mlp_precision=self.mlp_precision,
             z_hidden=self.z_hidden, y_dec_hidden=self.y_dec_hidden,
             transition_hidden=self.transition_hidden, init_hidden=self.init_hidden,
-            obs_scale=self.obs_scale)
+            obs_scale=self.obs_scale, action_gain=self.action_gain)
 
 
 class MissingFisherError(ConfigError):
@@ -325,6 +330,9 @@ class WorldModelTrainer:
                     rec_ma=float(self.loss.rewo.rec.ma))
         if self.curriculum is not None:
             logs["cur_ma"] = float(self.curriculum.multiplier.ma)
+        gain = self.loss.world_model.action_gain()
+        if gain is not None:  # the learnt action gain, one scalar per action dimension
+            logs.update({f"action_gain_{i}": float(g) for i, g in enumerate(gain.detach())})
         if not math.isfinite(logs["grad_norm"]):
             logs.pop("grad_norm")
         return logs

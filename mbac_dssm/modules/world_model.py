@@ -73,6 +73,11 @@ class WorldModelConfig:
     """σ_x of the Gaussian likelihood p(x|y) = N(x; decoder(y), σ_x² I)"""
     min_scale: float = 1e-3
     """floor of every predicted standard deviation"""
+    action_gain: bool = False
+    """the transition reads ``g ⊙ u`` with a learnt per-dimension gain ``g = exp(log g)``
+    (initialised to 1), a task-specific parameter outside ψ: a heavier body answers the same
+    torque with less acceleration, so a frozen base transition keeps the base's dynamics (and
+    latent coordinates) while ``g`` learns how strongly this body responds to the motor"""
 
     @property
     def pixels(self) -> bool:
@@ -226,6 +231,8 @@ class MultiLevelDVBF(nn.Module):
         self.transition = Transition(c.d_z, c.action_dim, c.transition_hidden, c.min_scale)
         self.initial_net = GaussianMLP(c.k_init * c.d_y, c.d_z, c.init_hidden,
                                        min_scale=c.min_scale)
+        self.log_action_gain = (nn.Parameter(torch.zeros(c.action_dim)) if c.action_gain
+                                else None)
         set_mlp_precision(self, c.mlp_precision)
 
     # -- parameter groups ---------------------------------------------------------------------
@@ -236,7 +243,8 @@ class MultiLevelDVBF(nn.Module):
                 yield name, p
 
     def task_named_parameters(self) -> Iterator[tuple[str, nn.Parameter]]:
-        """The task-specific parameters (y-encoder, x-decoder, y-decoder)."""
+        """The task-specific parameters (y-encoder, x-decoder, y-decoder; the action gain where
+        the config has one)."""
         for name, p in self.named_parameters():
             if name.split(".", 1)[0] not in PSI_MODULES:
                 yield name, p
@@ -290,7 +298,7 @@ class MultiLevelDVBF(nn.Module):
         locs, scales, zs = [z_loc], [z_scale], [z]
         prior_locs, prior_scales = [torch.zeros_like(z_loc)], [torch.ones_like(z_scale)]
         for t in range(1, y.shape[1]):
-            p_loc, p_scale = self.transition(z, action[:, t - 1])
+            p_loc, p_scale = self.latent_transition(z, action[:, t - 1])
             z_loc, z_scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
             z = sample(z_loc, z_scale) if sample_latents else z_loc
             locs.append(z_loc), scales.append(z_scale), zs.append(z)
@@ -302,11 +310,21 @@ class MultiLevelDVBF(nn.Module):
     def fuse(self, y: torch.Tensor, z_prev: torch.Tensor, action_prev: torch.Tensor
              ) -> Gaussian:
         """One fusion step ``q(z_t) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``."""
-        p_loc, p_scale = self.transition(z_prev, action_prev)
+        p_loc, p_scale = self.latent_transition(z_prev, action_prev)
         m_loc, m_scale = self.z_encoder(y)
         return Gaussian(*product_of_gaussians(m_loc, m_scale, p_loc, p_scale))
 
     # -- generation ---------------------------------------------------------------------------
+    def action_gain(self) -> torch.Tensor | None:
+        """``g`` of :attr:`WorldModelConfig.action_gain` ``[d_u]``, or ``None`` without one."""
+        return None if self.log_action_gain is None else self.log_action_gain.exp()
+
+    def latent_transition(self, z: torch.Tensor, action: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of ``q_trans(z' | z, u)``, the action scaled by the gain if any."""
+        gain = self.action_gain()
+        return self.transition(z, action if gain is None else action * gain)
+
     def decode(self, z: torch.Tensor, *, sample_y: bool = False) -> torch.Tensor:
         """The mean of ``p(x | y)`` with ``y`` the mean of (or a draw from) ``p(y | z)``."""
         y_loc, y_scale = self.y_decoder(z)
@@ -315,7 +333,7 @@ class MultiLevelDVBF(nn.Module):
     def transition_step(self, z: torch.Tensor, action: torch.Tensor, *, sample_next: bool = True
                         ) -> TransitionStep:
         """One latent step ``z' ~ q_trans(z' | z, u)`` (Eq. 2.11): a draw, or the mean."""
-        loc, scale = self.transition(z, action)
+        loc, scale = self.latent_transition(z, action)
         return TransitionStep(sample(loc, scale) if sample_next else loc, loc, scale)
 
     def imagine(self, z: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
