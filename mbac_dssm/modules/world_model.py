@@ -14,7 +14,8 @@ Time indices follow TorchRL: ``action[t]`` is the action taken at observation ``
 drives the transition from ``z[t]`` to ``z[t+1]`` (the thesis' ``u_{t+1}``).
 
 The transferable parameters ψ are the z-encoder, the transition and the initial network
-(:data:`PSI_MODULES`); the y-encoder, x-decoder and y-decoder are new for every task.
+(:data:`PSI_MODULES`); the y-encoder, x-decoder and y-decoder are new for every task, as is the
+optional action gain (:attr:`WorldModelConfig.action_gain`) the transition reads its action through.
 """
 from __future__ import annotations
 
