@@ -185,14 +185,38 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
                 d_y=4, d_z=3, conv_channels=(8, 8, 8), threads=1, progress=False, env_steps=240)
     donor = mbac.main(config(env="pendulum-pixels", out=str(tmp_path / "donor"), **tiny))
     assert donor["method"] == "scratch"
-    summary = mbac.main(config(
-        env="pendulum-pixels-heavy", method="bu", init_from=str(tmp_path / "base" / "checkpoint.pt"),
-        agent_from=str(tmp_path / "donor" / "checkpoint.pt"), out=str(tmp_path / "bu"), **tiny))
+    donor_path = str(tmp_path / "donor" / "checkpoint.pt")
+    base_path = str(tmp_path / "base" / "checkpoint.pt")
+    summary = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
+                               agent_from=donor_path, agent_from_reward=True,
+                               out=str(tmp_path / "bu"), **tiny))
     assert summary["method"] == "bu" and summary["env"] == "pendulum-pixels-heavy"
+    assert summary["reward_from"] == donor_path and not summary["reward_frozen"]
     ckpt = load_checkpoint(tmp_path / "bu" / "checkpoint.pt")
     assert "curriculum" in ckpt["model_trainer"]
+
+    def moved(run, part):
+        """Largest change of the agent's ``part`` from the donor's."""
+        own = load_checkpoint(tmp_path / run / "checkpoint.pt")["agent"]
+        given = load_checkpoint(donor_path)["agent"]
+        return max(float((own[k] - v).abs().max()) for k, v in given.items()
+                   if k.startswith(part))
+
+    assert moved("bu", "reward_model.") > 1e-5  # loaded, then trained on this run's replay
+    # --reward-from: the donor's reward model alone, kept fixed; the actor starts fresh
+    summary = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
+                               reward_from=donor_path, freeze_reward=True,
+                               out=str(tmp_path / "frozen-reward"), **tiny))
+    assert summary["reward_frozen"] and summary["agent_from"] is None
+    assert moved("frozen-reward", "reward_model.") == 0.0 < moved("frozen-reward", "actor.")
     with pytest.raises(ConfigError, match="needs --init-from"):
         mbac.main(config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
+    with pytest.raises(ConfigError, match="--freeze-reward keeps a loaded reward model"):
+        mbac.main(config(env="pendulum-pixels", freeze_reward=True, out=str(tmp_path / "x"),
+                         **tiny))
+    with pytest.raises(ConfigError, match="give one"):
+        mbac.main(config(env="pendulum-pixels", agent_from=donor_path, agent_from_reward=True,
+                         reward_from=donor_path, out=str(tmp_path / "x"), **tiny))
 
 
 def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does_not():

@@ -72,6 +72,14 @@ class MBACConfig(WorldModelTrainingConfig):
     agent_from_reward: bool = False
     """with --agent-from, also load its reward model r(z, u) (meaningful when ψ comes from the
     same run, so that z means the same: the curriculum's pixel stage)"""
+    reward_from: str | None = None
+    """MBAC checkpoint whose reward model r(z, u) alone is loaded (the actor and critic start
+    fresh): the base's reward on the same latent coordinates, e.g. with --freeze transition"""
+    freeze_reward: bool = False
+    """keep the loaded reward model (--agent-from-reward or --reward-from) fixed, never trained
+    on this run's replay: DMC's pendulums pay the same function of the angle whatever the body,
+    and with --freeze transition z keeps the base's coordinates, so the base's reward model
+    stays right where this run's replay holds few rewarded steps (off: it keeps training)"""
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
@@ -173,7 +181,8 @@ class MBACConfig(WorldModelTrainingConfig):
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (*WorldModelTrainingConfig.ADDED_FIELDS,
                                                "log_every", "collect_workers",
                                                "collect_reset", "actor_objective",
-                                               "actor_loc_bound", "expl_epsilon")
+                                               "actor_loc_bound", "expl_epsilon", "reward_from",
+                                               "freeze_reward")
 
     def __post_init__(self):
         if self.out is None:
@@ -209,8 +218,19 @@ class MBACConfig(WorldModelTrainingConfig):
             raise ConfigError(f"--buffer-size {self.buffer_size} is smaller than the warm-up "
                               f"data (--init-steps {self.init_steps} in trajectories of "
                               f"{self.traj_len}: {warmup} decisions)")
-        if self.agent_from and not Path(self.agent_from).is_file():
-            raise ConfigError(f"--agent-from {self.agent_from}: no such checkpoint")
+        for flag, path in (("--agent-from", self.agent_from), ("--reward-from", self.reward_from)):
+            if path and not Path(path).is_file():
+                raise ConfigError(f"{flag} {path}: no such checkpoint")
+        if self.agent_from_reward and not self.agent_from:
+            raise ConfigError("--agent-from-reward loads the reward model of --agent-from: give "
+                              "--agent-from too (or --reward-from for the reward model alone)")
+        if self.reward_from and self.agent_from_reward:
+            raise ConfigError("--reward-from and --agent-from-reward both name the reward model "
+                              "to load: give one")
+        if self.freeze_reward and not (self.reward_from or self.agent_from_reward):
+            raise ConfigError("--freeze-reward keeps a loaded reward model fixed: give "
+                              "--agent-from-reward or --reward-from (a fresh reward model must "
+                              "train)")
 
 
 class MBACAgent:
@@ -241,14 +261,23 @@ class MBACAgent:
                                  actor_loc_bound=cfg.actor_loc_bound).to(cfg.device)
         set_mlp_precision(self.agent, cfg.mlp_precision)
         if cfg.agent_from:
-            self._load_actor_critic(load_checkpoint(cfg.agent_from))
+            self._load_agent_parts(load_checkpoint(cfg.agent_from), "--agent-from",
+                                   ("actor.", "critic.", "reward_model.")
+                                   if cfg.agent_from_reward else ("actor.", "critic."))
+        if cfg.reward_from:
+            self._load_agent_parts(load_checkpoint(cfg.reward_from), "--reward-from",
+                                   ("reward_model.",))
+        # the reward loss stays evaluated when frozen: reward_mse tells how well the loaded model
+        # fits this run's replay
         self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
-        reward_group = {"params": list(self.agent.reward_model.parameters()), "name": "reward",
-                        "base_lr": cfg.lr_model, "lr": cfg.lr_model}
+        self.agent.reward_model.requires_grad_(not cfg.freeze_reward)
+        reward_groups = [] if cfg.freeze_reward else [
+            {"params": list(self.agent.reward_model.parameters()), "name": "reward",
+             "base_lr": cfg.lr_model, "lr": cfg.lr_model}]
         obs_shape = tuple(self.env.observation_spec[self.obs_key].shape)
         wm = build_world_model_training(cfg, obs_shape, action_spec.shape[-1], self.obs_key,
                                         extra_losses=[self.reward_loss],
-                                        extra_param_groups=[reward_group])
+                                        extra_param_groups=reward_groups)
         self.world_model, self.model_trainer = wm.world_model, wm.trainer
         self.rewo = wm.loss.rewo
         self.imagined = LatentImaginationEnv(self.world_model, self.agent.reward_model,
@@ -355,18 +384,16 @@ class MBACAgent:
             return env
         return TransformedEnv(env, DeviceCastTransform(device, env.device))
 
-    def _load_actor_critic(self, ckpt: dict) -> None:
+    def _load_agent_parts(self, ckpt: dict, flag: str, parts: tuple[str, ...]) -> None:
+        """Load the ``parts`` (state-dict prefixes) of an MBAC checkpoint's agent."""
         state = ckpt.get("agent")
         if state is None:
-            raise ConfigError(f"--agent-from {self.cfg.agent_from} is not an MBAC checkpoint (it "
-                              f"has no 'agent')")
+            raise ConfigError(f"{flag} is not an MBAC checkpoint (it has no 'agent')")
         own = self.agent.state_dict()
-        parts = ("actor.", "critic.", "reward_model.") if self.cfg.agent_from_reward else (
-            "actor.", "critic.")
         keep = {k: v for k, v in state.items() if k.startswith(parts)}
         bad = [k for k, v in keep.items() if k not in own or own[k].shape != v.shape]
         if bad:
-            raise ConfigError(f"--agent-from does not fit this agent ({bad[:3]}...): the latent "
+            raise ConfigError(f"{flag} does not fit this agent ({bad[:3]}...): the latent "
                              f"size d_z and the actor / critic / reward widths must match")
         self.agent.load_state_dict(keep, strict=False)
 
@@ -639,5 +666,7 @@ def summary_of(agent: MBACAgent, final: dict, random: dict) -> dict:
         "wall_s": round(agent.counters["wall_s"], 1),
         "initial_phase_ended_at": int(agent.rewo.switched_at),
         "init_from": cfg.init_from, "agent_from": cfg.agent_from,
+        "reward_from": cfg.reward_from or (cfg.agent_from if cfg.agent_from_reward else None),
+        "reward_frozen": cfg.freeze_reward,
         "standard_episode_env_steps": agent.eval_len * cfg.action_repeat,
     }
