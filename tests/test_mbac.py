@@ -267,6 +267,14 @@ def test_freeze_keeps_those_parts_of_the_base_psi_through_model_and_actor_critic
     assert psi_moved("gain", "transition") == 0.0
     gained, _ = world_model_of(tmp_path / "gain" / "checkpoint.pt")
     assert gained.log_action_gain is not None and float(gained.log_action_gain.abs()) > 0
+    # a known gain stays where it is set
+    mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "known"),
+                          freeze=("transition",), action_gain=True, action_gain_fixed=0.5, **tiny))
+    known, _ = world_model_of(tmp_path / "known" / "checkpoint.pt")
+    assert float(known.action_gain()) == pytest.approx(0.5, abs=1e-6)
+    with pytest.raises(ConfigError, match="give --action-gain too"):
+        mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "z"),
+                              action_gain_fixed=0.5, **tiny))
     with pytest.raises(ConfigError, match="--freeze keeps"):
         mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "x"),
                               **{**tiny, "method": "scratch", "init_from": None,

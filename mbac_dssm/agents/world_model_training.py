@@ -110,6 +110,10 @@ class WorldModelTrainingConfig:
     """learn a task-specific gain on the action the transition reads (z' from z and g ⊙ u, g
     initialised to 1, outside ψ and the constraint): with --freeze transition a heavier body
     keeps the base's dynamics and latent coordinates, and g learns the weaker torque"""
+    action_gain_fixed: float | None = None
+    """with --action-gain, a known gain g kept fixed instead of learnt (the body change the
+    user knows: the heavy pendulum's doubled mass and inertia halve the motor's angular
+    acceleration, g = 0.5); none: g is learnt"""
     gamma_bu: float = 1.0
     """bu: γ, scale of the curriculum term"""
     zeta_bu: float = 0.3
@@ -138,7 +142,7 @@ class WorldModelTrainingConfig:
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
                                                 "initial_phase_measurement", "new_lr_scale",
-                                                "action_gain")
+                                                "action_gain", "action_gain_fixed")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
@@ -171,6 +175,11 @@ class WorldModelTrainingConfig:
         if self.freeze and self.method == "scratch":
             raise ConfigError("--freeze keeps parts of the base's ψ: it needs --method pt or bu "
                               "and --init-from")
+        if self.action_gain_fixed is not None and not self.action_gain:
+            raise ConfigError("--action-gain-fixed sets the gain of --action-gain: give "
+                              "--action-gain too")
+        if self.action_gain_fixed is not None and not self.action_gain_fixed > 0:
+            raise ConfigError(f"--action-gain-fixed must be above 0, got {self.action_gain_fixed}")
         if self.init_from and not Path(self.init_from).is_file():
             raise ConfigError(f"--init-from {self.init_from}: no such checkpoint")
 
@@ -245,6 +254,10 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     for name, p in world_model.named_parameters():
         if name in frozen:
             p.requires_grad_(False)
+    if cfg.action_gain_fixed is not None:
+        with torch.no_grad():
+            world_model.log_action_gain.fill_(math.log(cfg.action_gain_fixed))
+        world_model.log_action_gain.requires_grad_(False)
     for group in groups:
         group["params"] = [p for p in group["params"] if p.requires_grad]
     groups = [g for g in groups if g["params"]]
