@@ -316,3 +316,24 @@ def test_the_action_gain_scales_what_the_transition_reads_and_learns_a_weaker_mo
         nll = (((z_next - loc) / scale) ** 2).mean()
         opt.zero_grad(), nll.backward(), opt.step()
     assert abs(float(wm.action_gain()) - 0.5) < 0.02
+
+
+def test_load_task_parts_copies_the_frame_encoder_and_decoders_but_not_the_gain_or_psi():
+    from mbac_dssm.agents.transfer import TransferMismatchError, load_task_parts
+
+    pixels = dict(obs_shape=(3, 32, 32), d_y=6, d_z=3, conv_channels=(8, 8, 8), action_dim=1)
+    base = MultiLevelDVBF(WorldModelConfig(**pixels))
+    target = MultiLevelDVBF(WorldModelConfig(**pixels, action_gain=True))
+    with torch.no_grad():
+        target.log_action_gain.fill_(-0.7)
+    psi_before = {n: p.clone() for n, p in target.psi_named_parameters()}
+    copied = load_task_parts(target, base.state_dict())
+    assert copied and {n.split(".", 1)[0] for n in copied} == {"y_encoder", "x_decoder",
+                                                               "y_decoder"}
+    own, given = dict(target.named_parameters()), dict(base.named_parameters())
+    assert all(torch.equal(own[n], given[n]) for n in copied)
+    assert float(target.log_action_gain) == pytest.approx(-0.7)  # the target's body
+    assert all(torch.equal(p, psi_before[n]) for n, p in target.psi_named_parameters())
+    state = small((2,), d_y=6, d_z=3)  # another observation kind
+    with pytest.raises(TransferMismatchError, match="same observations"):
+        load_task_parts(target, state.state_dict())

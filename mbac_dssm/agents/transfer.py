@@ -58,6 +58,28 @@ def load_psi(world_model: MultiLevelDVBF, state_dict: Mapping[str, torch.Tensor]
     return names
 
 
+def load_task_parts(world_model: MultiLevelDVBF, state_dict: Mapping[str, torch.Tensor]
+                    ) -> list[str]:
+    """Copy the task-specific networks (y-encoder, x-decoder, y-decoder) of a base world-model
+    ``state_dict`` into ``world_model``; the action gain, a property of the target's body, stays.
+
+    Raises:
+        TransferMismatchError: a part is missing or its shape differs (another observation kind).
+    """
+    own = dict(world_model.task_named_parameters())
+    names = [n for n in own if n != "log_action_gain"]
+    missing = [n for n in names if n not in state_dict]
+    wrong = [n for n in names if n in state_dict and own[n].shape != state_dict[n].shape]
+    if missing or wrong:
+        raise TransferMismatchError(
+            f"the base's task-specific parts do not fit this model ({(missing + wrong)[:3]}...): "
+            f"--init-task-parts needs a base with the same observations and widths")
+    with torch.no_grad():
+        for n in names:
+            own[n].copy_(state_dict[n])
+    return names
+
+
 def transfer_payload(world_model: MultiLevelDVBF, fisher: Mapping[str, torch.Tensor]
                      ) -> dict[str, Any]:
     """What a base checkpoint carries for the curriculum: ψ* and F."""

@@ -20,7 +20,8 @@ from tensordict import TensorDictBase
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
 from mbac_dssm.cli import ConfigError, check_device, check_fields
-from mbac_dssm.agents.transfer import check_transferable, load_psi, transfer_payload
+from mbac_dssm.agents.transfer import (check_transferable, load_psi, load_task_parts,
+                                     transfer_payload)
 from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
 from mbac_dssm.objectives.constraints import REWO
 from mbac_dssm.objectives.curriculum import (BayesianUpdateLoss, set_phase_lr,
@@ -106,6 +107,11 @@ class WorldModelTrainingConfig:
     """pt / bu: parts of ψ that stay the base's, never trained (the Bayesian update's λ_bu → ∞
     limit for them), any of z_encoder, transition, initial_net: a frozen transition pins the
     latent coordinates, so a base agent's actor, critic and reward model read the target's z"""
+    init_task_parts: bool = False
+    """pt / bu: also start the task-specific parts (frame encoder, decoders) from the base's,
+    where the base saw the same observations (the heavy pixel pendulum from the pixel one): the
+    target's z starts in the base's coordinates, which a fresh frame encoder need not find even
+    beside a frozen transition (off: fresh, the thesis)"""
     action_gain: bool = False
     """learn a task-specific gain on the action the transition reads (z' from z and g ⊙ u, g
     initialised to 1, outside ψ and the constraint): with --freeze transition a heavier body
@@ -142,7 +148,8 @@ class WorldModelTrainingConfig:
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
                                                 "initial_phase_measurement", "new_lr_scale",
-                                                "action_gain", "action_gain_fixed")
+                                                "action_gain", "action_gain_fixed",
+                                                "init_task_parts")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
@@ -172,6 +179,9 @@ class WorldModelTrainingConfig:
         if unknown:
             raise ConfigError(f"--freeze {' '.join(unknown)}: not a part of ψ; choose from "
                               f"{' '.join(PSI_MODULES)}")
+        if self.init_task_parts and self.method == "scratch":
+            raise ConfigError("--init-task-parts starts from a base's networks: it needs "
+                              "--method pt or bu and --init-from")
         if self.freeze and self.method == "scratch":
             raise ConfigError("--freeze keeps parts of the base's ψ: it needs --method pt or bu "
                               "and --init-from")
@@ -230,6 +240,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
         check_transferable(WorldModelConfig.from_dict(base["world_model_config"]),
                            world_model.config)
         load_psi(world_model, base["world_model"])
+        if cfg.init_task_parts:
+            load_task_parts(world_model, base["world_model"])
     rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
                 ma_rate=cfg.ma_rate).to(cfg.device)
     loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
