@@ -173,6 +173,7 @@ def _tiny_state_base(tmp_path):
 
 def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path):
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.agents.transfer import transfer_alignment
     from mbac_dssm.cli import ConfigError
     from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
 
@@ -211,6 +212,8 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     assert moved("frozen-reward", "reward_model.") == 0.0 < moved("frozen-reward", "actor.")
     with pytest.raises(ConfigError, match="needs --init-from"):
         mbac.main(config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
+    with pytest.raises(ValueError, match="pixel model with no state base"):
+        transfer_alignment(tmp_path / "bu" / "checkpoint.pt", donor_path)
     with pytest.raises(ConfigError, match="--freeze-reward keeps a loaded reward model"):
         mbac.main(config(env="pendulum-pixels", freeze_reward=True, out=str(tmp_path / "x"),
                          **tiny))

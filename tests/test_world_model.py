@@ -337,3 +337,15 @@ def test_load_task_parts_copies_the_frame_encoder_and_decoders_but_not_the_gain_
     state = small((2,), d_y=6, d_z=3)  # another observation kind
     with pytest.raises(TransferMismatchError, match="same observations"):
         load_task_parts(target, state.state_dict())
+
+
+def test_with_action_gain_copies_the_model_and_drives_its_transition_with_the_gain():
+    from mbac_dssm.agents.transfer import with_action_gain
+
+    base = small((2,), d_y=4, d_z=3, action_dim=1).eval()
+    z, u = torch.randn(5, 3), torch.rand(5, 1) * 2 - 1
+    same = with_action_gain(base, torch.ones(1))
+    assert torch.allclose(same.latent_transition(z, u)[0], base.latent_transition(z, u)[0])
+    half = with_action_gain(base, torch.full((1,), 0.5))
+    assert torch.allclose(half.latent_transition(z, u)[0], base.latent_transition(z, 0.5 * u)[0])
+    assert base.action_gain() is None  # the base itself is left as it was

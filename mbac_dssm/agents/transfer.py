@@ -95,11 +95,26 @@ def world_model_of(checkpoint: str | Path) -> tuple[MultiLevelDVBF, dict[str, An
     return model.eval(), ckpt
 
 
+def with_action_gain(world_model: MultiLevelDVBF, gain: torch.Tensor) -> MultiLevelDVBF:
+    """A copy of ``world_model`` whose transition reads ``gain ⊙ u`` (:attr:`WorldModelConfig.
+    action_gain`), in eval mode."""
+    config = WorldModelConfig(**{**world_model.config.as_dict(), "action_gain": True})
+    copy = MultiLevelDVBF(config)
+    copy.load_state_dict(world_model.state_dict(), strict=False)
+    with torch.no_grad():
+        copy.log_action_gain.copy_(gain.detach().log())
+    return copy.eval()
+
+
 def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *,
                        episodes: int = 8, steps: int = 100, seed: int = 1) -> dict[str, float]:
     """:func:`~mbac_dssm.evaluation.metrics.latent_alignment` of a pendulum run's world model
     against its base's (the run's ``init_from`` unless ``base`` is given), on ``episodes``
-    random-action episodes of ``steps`` decisions from random states in the run's env.
+    random-action episodes of ``steps`` decisions from random states in the run's env. A pixel
+    base is followed to the state model it came from (the heavy pendulum from the curriculum's
+    pixel stage: that stage's z is its state base's), which reads the true cos θ, sin θ; where
+    the run learnt (or was given) an action gain, the base filters with the same gain, so that
+    its z follows the target's body (without it the light base runs light dynamics on heavy data).
 
     Raises:
         ValueError: the run names no base and none is given.
@@ -109,7 +124,16 @@ def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *
     base = base or cfg.get("init_from")
     if not base:
         raise ValueError(f"{checkpoint} names no base (--init-from): pass one")
-    base_model, _ = world_model_of(base)
+    base_model, base_ckpt = world_model_of(base)
+    while base_model.config.pixels:  # a pixel base: the state model its own ψ came from
+        parent = base_ckpt.get("config", {}).get("init_from")
+        if not parent:
+            raise ValueError(f"{base} is a pixel model with no state base (--init-from) of its "
+                             f"own: pass a pendulum-state checkpoint as the base")
+        base, (base_model, base_ckpt) = parent, world_model_of(parent)
+    gain = model.action_gain()
+    if gain is not None and base_model.action_gain() is None:
+        base_model = with_action_gain(base_model, gain)
     env = make_env(cfg["env"], action_repeat=cfg.get("action_repeat"), max_steps=steps,
                    seed=seed, reset_mode="random")
     try:
