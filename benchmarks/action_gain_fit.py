@@ -1,0 +1,79 @@
+"""Which action gain do a run's own latent coordinates imply?
+
+    python benchmarks/action_gain_fit.py runs/heavy --windows 48
+
+Reads the run's ``checkpoint.pt`` and the replay snapshot it names, filters ``--windows``
+replayed windows (the run's ``--seq-len``, inside one trajectory) with the run's world model,
+and prints, for each gain g of a grid, the one-step negative log-likelihood of the posterior
+means z_{t+1} under the run's transition from z_t driven by g ⊙ u_t (summed over d_z, averaged
+over steps). With ``--freeze transition`` the transition is the base's, so the minimum says
+which motor the run's frame encoder and filter have made the data look like; the run's own g
+(learnt or fixed) is printed beside it. A pendulum run's true gain on the heavy body is 0.5.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
+
+import torch
+
+from mbac_dssm.agents.transfer import with_action_gain, world_model_of
+from mbac_dssm.data.dataset import TRAJ_KEY
+from mbac_dssm.data.memmap import read_memmap_tree
+
+GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
+
+
+@torch.no_grad()
+def gain_nll(run: Path, windows: int, seed: int = 0) -> dict[float, float]:
+    """One-step NLL of the run's posterior z under its transition, for every g of the grid."""
+    model, ckpt = world_model_of(run / "checkpoint.pt")
+    replay = ckpt["replay"]
+    steps = read_memmap_tree(run / replay["folder"], replay["len"])
+    seq_len = ckpt["config"]["seq_len"]
+    episode = steps[TRAJ_KEY].reshape(-1)
+    starts = torch.tensor([i for i in range(0, len(steps) - seq_len + 1, seq_len // 2)
+                           if episode[i] == episode[i + seq_len - 1]])
+    if len(starts) == 0:
+        raise SystemExit(f"error: {run} holds no {seq_len}-step window inside one trajectory")
+    pick = starts[torch.randperm(len(starts), generator=torch.Generator().manual_seed(seed))
+                  [:windows]]
+    batch = steps[pick[:, None] + torch.arange(seq_len)]
+    obs_key = "pixels" if "pixels" in batch.keys() else "observation"
+    u = batch["action"].float()
+    z = model.filter(batch[obs_key], u, sample_latents=False).z_loc
+    out = {}
+    for g in GRID:
+        gained = with_action_gain(model, torch.full((u.shape[-1],), g))
+        loc, scale = gained.latent_transition(z[:, :-1], u[:, :-1])
+        nll = ((z[:, 1:] - loc) / scale).pow(2) / 2 + scale.log() + 0.5 * math.log(2 * math.pi)
+        out[g] = float(nll.sum(-1).mean())
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", help="an MBAC run folder")
+    parser.add_argument("--windows", type=int, default=48)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    run = Path(args.run)
+    model, _ = world_model_of(run / "checkpoint.pt")
+    own = model.action_gain()
+    own = None if own is None else own.detach()
+    nll = gain_nll(run, args.windows, args.seed)
+    best = min(nll, key=nll.get)
+    print(f"{run}: the run's own gain "
+          f"{'none (1)' if own is None else ', '.join(f'{float(g):.3f}' for g in own)}")
+    for g, value in nll.items():
+        print(f"  g = {g:.1f}: one-step NLL of the posterior z {value:9.2f}"
+              f"{'   <- best' if g == best else ''}")
+
+
+if __name__ == "__main__":
+    main()
