@@ -13,7 +13,6 @@ which motor the run's frame encoder and filter have made the data look like; the
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
@@ -21,16 +20,18 @@ import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
 import torch
 
 from mbac_dssm.agents.transfer import with_action_gain, world_model_of
+from mbac_dssm.data import obs_key_for
 from mbac_dssm.data.dataset import TRAJ_KEY
 from mbac_dssm.data.memmap import read_memmap_tree
+from mbac_dssm.modules.distributions import gaussian_nll
 
 GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
 
 
 @torch.no_grad()
-def gain_nll(run: Path, windows: int, seed: int = 0) -> dict[float, float]:
-    """One-step NLL of the run's posterior z under its transition, for every g of the grid."""
-    model, ckpt = world_model_of(run / "checkpoint.pt")
+def gain_nll(model, ckpt: dict, run: Path, windows: int, seed: int = 0) -> dict[float, float]:
+    """One-step NLL of the run's posterior z under its transition, for every g of the grid
+    (``model``, ``ckpt``: the run's, from :func:`world_model_of`)."""
     replay = ckpt["replay"]
     steps = read_memmap_tree(run / replay["folder"], replay["len"])
     seq_len = ckpt["config"]["seq_len"]
@@ -42,15 +43,14 @@ def gain_nll(run: Path, windows: int, seed: int = 0) -> dict[float, float]:
     pick = starts[torch.randperm(len(starts), generator=torch.Generator().manual_seed(seed))
                   [:windows]]
     batch = steps[pick[:, None] + torch.arange(seq_len)]
-    obs_key = "pixels" if "pixels" in batch.keys() else "observation"
+    obs_key = obs_key_for(model.config.pixels)
     u = batch["action"].float()
     z = model.filter(batch[obs_key], u, sample_latents=False).z_loc
     out = {}
     for g in GRID:
         gained = with_action_gain(model, torch.full((u.shape[-1],), g))
         loc, scale = gained.latent_transition(z[:, :-1], u[:, :-1])
-        nll = ((z[:, 1:] - loc) / scale).pow(2) / 2 + scale.log() + 0.5 * math.log(2 * math.pi)
-        out[g] = float(nll.sum(-1).mean())
+        out[g] = float(gaussian_nll(z[:, 1:], loc, scale).mean())
     return out
 
 
@@ -63,10 +63,10 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     run = Path(args.run)
-    model, _ = world_model_of(run / "checkpoint.pt")
+    model, ckpt = world_model_of(run / "checkpoint.pt")
     own = model.action_gain()
     own = None if own is None else own.detach()
-    nll = gain_nll(run, args.windows, args.seed)
+    nll = gain_nll(model, ckpt, run, args.windows, args.seed)
     best = min(nll, key=nll.get)
     print(f"{run}: the run's own gain "
           f"{'none (1)' if own is None else ', '.join(f'{float(g):.3f}' for g in own)}")
