@@ -1,0 +1,110 @@
+"""Does a pendulum MBAC run's critic value the swing-up? Its V(z) and actions along standard
+episodes, under the run's policy and under an energy pump.
+
+    python benchmarks/critic_values.py runs/mbac-heavy --episodes 3
+
+Plays the run's deterministic policy (the filter and the actor, as the evaluation does) from
+DMC's start, then the same number of episodes under a pump that reads the simulator's state and
+pushes with the swing, a = sign(ω) (the filter still runs, so V(z) is the critic's value of the
+posterior it would act on). Per episode it prints every 10th decision's cos θ (θ = 0 upright),
+ω, the action taken, the actor's action, V(z) and the reward over the next 10 decisions; then,
+pooled, V(z) and the mean |action| in bands of the pendulum's energy E = cos θ + ω²/(2 ω₀²)
+(ω₀² = g / l of DMC's pendulum; E = 1 is just enough to reach the top). A critic that values the
+swing-up rises with E below 1; a flat V at low E with actions near 0 is a policy stuck at the
+bottom. Works for state and pixel runs (the truth comes from ``"physics_state"``, which every
+env of the package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import tempfile
+
+import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
+import torch
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from mbac_dssm.agents.mbac import MBACAgent
+from mbac_dssm.agents.online_filter import OnlineFilter, RecordAction
+
+OMEGA0_SQ = 9.81 / 0.5  # DMC pendulum: g / l (pole length 0.5 m, the mass at its end)
+ENERGY_BANDS = ((-1.5, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 100.0))
+
+
+class EnergyPump(TensorDictModuleBase):
+    """Replaces the actor's action by sign(ω) of the simulator's state (a = +1 at rest); keeps
+    the actor's under ``"actor_action"``. in_keys: ``"physics_state"``, ``"action"``; out_keys:
+    ``"action"``, ``"actor_action"``."""
+
+    def __init__(self):
+        super().__init__()
+        self.in_keys = ["physics_state", "action"]
+        self.out_keys = ["action", "actor_action"]
+
+    def forward(self, tensordict):
+        action = tensordict.get("action")
+        omega = tensordict.get("physics_state")[..., 1:2]
+        tensordict.set("actor_action", action.clone())
+        tensordict.set("action", torch.where(omega >= 0, 1.0, -1.0).to(action.dtype)
+                       .expand_as(action))
+        return tensordict
+
+
+def energy(physics_state: torch.Tensor) -> torch.Tensor:
+    """cos θ + ω² / (2 ω₀²): 1 at the top at rest, −1 at the bottom at rest."""
+    theta, omega = physics_state[..., 0], physics_state[..., 1]
+    return torch.cos(theta) + omega ** 2 / (2 * OMEGA0_SQ)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run", help="an MBAC run folder on a pendulum task (state or pixels)")
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--every", type=int, default=10, help="decisions between printed rows")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:  # resume reads (and tidies) a folder: a copy
+        shutil.copytree(args.run, f"{tmp}/run", ignore=shutil.ignore_patterns(".replay-live"))
+        agent = MBACAgent.resume(f"{tmp}/run")
+        if not agent.cfg.env.startswith("pendulum"):
+            raise SystemExit(f"error: critic_values reads a pendulum's state, not {agent.cfg.env}")
+        critic, world_model = agent.agent.critic, agent.world_model
+        pump = TensorDictSequential(OnlineFilter(world_model, agent.obs_key), agent.agent.actor,
+                                    EnergyPump(), RecordAction(world_model.config.k_init))
+        pooled = {}
+        for name, policy in (("policy", agent.policy), ("pump", pump)):
+            torch.manual_seed(args.seed)
+            rows = []
+            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+                for i in range(args.episodes):
+                    td = agent.eval_env.rollout(agent.eval_len, policy=policy)
+                    value = critic(td.select("z").clone()).get("state_value").squeeze(-1)
+                    state, reward = td["physics_state"], td["next", "reward"].squeeze(-1)
+                    action = td["action"].squeeze(-1)
+                    actor = td.get("actor_action", td["action"]).squeeze(-1)
+                    print(f"{name}, episode {i}: start {math.degrees(float(state[0, 0])):.0f}°, "
+                          f"return {float(reward.sum()):.1f}")
+                    for s in range(0, reward.shape[0], args.every):
+                        print(f"  {s:3d}: cos θ {math.cos(float(state[s, 0])):+.2f}  "
+                              f"ω {float(state[s, 1]):+5.1f}  a {float(action[s]):+.2f}  "
+                              f"actor {float(actor[s]):+.2f}  V {float(value[s]):7.1f}  "
+                              f"reward {float(reward[s:s + args.every].sum()):4.1f}")
+                    rows.append((energy(state), value, actor.abs()))
+            pooled[name] = [torch.cat(x) for x in zip(*rows)]
+        agent.close()
+    print("energy E        " + "".join(f"{name + ' n':>10} {'V(z)':>6}  {'|actor|':>7}"
+                                        for name in pooled))
+    for low, high in ENERGY_BANDS:
+        line = f"[{low:+.1f}, {high:+.1f})  "
+        for e, value, actor in pooled.values():
+            m = (e >= low) & (e < high)
+            line += (f"{int(m.sum()):10d} {float(value[m].mean()):6.1f}  "
+                     f"{float(actor[m].mean()):7.2f}" if m.any() else f"{0:10d} {'–':>6}  {'–':>7}")
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
