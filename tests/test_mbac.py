@@ -518,3 +518,35 @@ def test_expl_epsilon_replaces_that_share_of_collected_actions_with_uniform_kick
         torch.testing.assert_close(td["next", "filter_u_prev"], td["action"])
     assert shares[0.0] == 0.0
     assert 0.5 * 0.95 - 0.1 < shares[0.5] < 0.5 * 0.95 + 0.1  # P(kick) · P(uniform < 0.9)
+
+
+def test_imagination_starts_draw_the_reward_share_from_rewarded_steps_only():
+    from mbac_dssm.agents.mbac import imagination_starts
+
+    B, T = 4, 25  # z = the step's index; reward on 3 of the 100 steps, one of them twice as much
+    reward = torch.zeros(B, T, 1)
+    reward.view(-1)[[7, 40, 93]] = torch.tensor([1.0, 1.0, 2.0])
+    batch = TensorDict(posterior=TensorDict(z=torch.arange(B * T).float()
+                                            .view(B, T, 1), batch_size=[B, T]),
+                       next=TensorDict(reward=reward, batch_size=[B, T]), batch_size=[B, T])
+    torch.manual_seed(0)
+    uniform = imagination_starts(batch, 40)["z"].squeeze(-1).long()
+    torch.manual_seed(0)  # share 0 draws exactly what the uniform draw did
+    assert torch.equal(imagination_starts(batch, 40, 0.0)["z"].squeeze(-1).long(), uniform)
+    assert uniform.unique().numel() == 40  # without replacement
+    assert torch.equal(imagination_starts(batch, 0)["z"].squeeze(-1).long(), torch.arange(100))
+
+    torch.manual_seed(1)
+    draws = torch.cat([imagination_starts(batch, 40, 0.5)["z"].squeeze(-1).long()
+                       for _ in range(200)]).view(200, 40)
+    rewarded, rest = draws[:, :20], draws[:, 20:]
+    assert set(rewarded.unique().tolist()) == {7, 40, 93}
+    share_93 = float((rewarded == 93).float().mean())  # weight 2 of 4
+    assert 0.45 < share_93 < 0.55
+    assert all(row.unique().numel() == 20 for row in rest)  # the uniform half: no repeats
+
+    all_rewarded = imagination_starts(batch, 10, 1.0)["z"].squeeze(-1).long()
+    assert set(all_rewarded.tolist()) <= {7, 40, 93} and all_rewarded.numel() == 10
+    unrewarded = batch.clone()
+    unrewarded["next", "reward"].zero_()  # nothing rewarded: uniform, without replacement
+    assert imagination_starts(unrewarded, 40, 1.0)["z"].unique().numel() == 40

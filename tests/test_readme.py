@@ -13,3 +13,18 @@ def test_the_readme_reuse_snippet_runs():
     exec(compile(code, str(README), "exec"), scope)  # noqa: S102 -- our own README
     assert scope["traj"]["next", "reward"].shape == (12, 15, 1)
     assert scope["out"]["loss_rec"].requires_grad
+
+
+def test_every_recipes_help_renders(capsys):
+    """``--help`` formats every flag's help (a stray ``%`` in a docstring breaks argparse)."""
+    import importlib
+
+    import pytest
+
+    for name in ("compare_mbac", "compare_transfer", "curriculum_mbac", "pendulum_state_mbac",
+                 "pixel_pendulum_mbac", "train_sequence_model"):
+        cli = importlib.import_module(f"mbac_dssm.recipes.{name}").cli
+        with pytest.raises(SystemExit) as exit_:
+            cli(argv=["--help"])
+        assert exit_.value.code == 0, name
+        assert "usage:" in capsys.readouterr().out, name

@@ -129,6 +129,11 @@ class MBACConfig(WorldModelTrainingConfig):
     """imagination horizon H"""
     imagine_starts: int = 256
     """posterior latents of the batch that start imagined rollouts (0: all B x T)"""
+    imagine_reward_share: float = 0.0
+    """share of the imagination starts drawn in proportion to the observed reward of the
+    replayed step (with replacement; the rest uniform, as before): on a sparse reward the
+    actor-critic then also practises where the reward is, e.g. the hold near the top, which
+    uniform starts reach in a few per cent of the draws; 0: uniform starts (the thesis)"""
     gamma: float = 0.99
     """discount per decision"""
     lmbda: float = 0.95
@@ -182,7 +187,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "log_every", "collect_workers",
                                                "collect_reset", "actor_objective",
                                                "actor_loc_bound", "expl_epsilon", "reward_from",
-                                               "freeze_reward")
+                                               "freeze_reward", "imagine_reward_share")
 
     def __post_init__(self):
         if self.out is None:
@@ -196,7 +201,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                   "expl_noise", "warmup_updates", "imagine_starts",
                                   "actor_loc_bound"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
-                    unit=(*r["unit"], "lmbda", "expl_epsilon"),
+                    unit=(*r["unit"], "lmbda", "expl_epsilon", "imagine_reward_share"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
 
     def validate(self) -> None:
@@ -231,6 +236,33 @@ class MBACConfig(WorldModelTrainingConfig):
             raise ConfigError("--freeze-reward keeps a loaded reward model fixed: give "
                               "--agent-from-reward or --reward-from (a fresh reward model must "
                               "train)")
+
+
+def imagination_starts(batch: TensorDictBase, n: int, reward_share: float = 0.0,
+                       reward_key=("next", "reward")) -> TensorDictBase:
+    """``n`` posterior latents of a trained-on ``[B, T]`` batch that start imagined rollouts.
+
+    Uniform without replacement (``n`` 0 or ≥ B·T: all of them, in order), except that a share
+    ``reward_share`` of the ``n`` is drawn with replacement in proportion to each step's observed
+    reward (``batch[reward_key]``); a batch without reward falls back to uniform starts.
+
+    Args:
+        batch: carries ``"posterior"`` (``[B, T]``, the world model's latents) and the reward.
+        n: starts to draw (0: all B·T).
+        reward_share: in [0, 1]; 0 keeps the uniform draw (and its random numbers) unchanged.
+    """
+    starts = batch.get("posterior").reshape(-1)
+    total = starts.shape[0]
+    n = n if n and n < total else total
+    weights = batch.get(reward_key).reshape(-1).clamp_min(0) if reward_share else None
+    if weights is None or not float(weights.sum()) > 0:
+        if n < total:
+            starts = starts[torch.randperm(total, device=starts.device)[:n]]
+        return starts
+    k = round(reward_share * n)
+    rewarded = torch.multinomial(weights.float(), k, replacement=True)
+    uniform = torch.randperm(total, device=starts.device)[:n - k]
+    return starts[torch.cat([rewarded, uniform])]
 
 
 class MBACAgent:
@@ -462,12 +494,9 @@ class MBACAgent:
         return max(0, self.updates - max(self.counters["collected_at"], self.cfg.warmup_updates))
 
     def imagination_starts(self, batch: TensorDictBase) -> TensorDictBase:
-        """The posterior latents of a trained-on batch (flattened), ``imagine_starts`` of them."""
-        starts = batch.get("posterior").reshape(-1)
-        n = self.cfg.imagine_starts
-        if n and n < starts.shape[0]:
-            starts = starts[torch.randperm(starts.shape[0], device=starts.device)[:n]]
-        return starts
+        """The posterior latents of a trained-on batch (flattened), ``imagine_starts`` of them
+        (:func:`imagination_starts`)."""
+        return imagination_starts(batch, self.cfg.imagine_starts, self.cfg.imagine_reward_share)
 
     def update(self, train_agent: bool = True) -> dict[str, float]:
         """Line 6 (model learning) and, with ``train_agent``, lines 7-10 (policy and critic
