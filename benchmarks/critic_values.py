@@ -2,6 +2,7 @@
 episodes, under the run's policy and under an energy pump.
 
     python benchmarks/critic_values.py runs/mbac-heavy --episodes 3
+    python benchmarks/critic_values.py runs/mbac-heavy --episodes 0 --upright 0 3 -3 6 10 20
 
 Plays the run's deterministic policy (the filter and the actor, as the evaluation does) from
 DMC's start, then the same number of episodes under a pump that reads the simulator's state and
@@ -11,7 +12,8 @@ posterior it would act on). Per episode it prints every 10th decision's cos θ (
 pooled, V(z) and the mean |action| in bands of the pendulum's energy E = cos θ + ω²/(2 ω₀²)
 (ω₀² = g / l of DMC's pendulum; E = 1 is just enough to reach the top). A critic that values the
 swing-up rises with E below 1; a flat V at low E with actions near 0 is a policy stuck at the
-bottom. Works for state and pixel runs (the truth comes from ``"physics_state"``, which every
+bottom. ``--upright DEG ...`` also plays one standard episode per angle from rest at that angle
+from upright (the simulator set after DMC's reset): does the policy hold the pole it is given? Works for state and pixel runs (the truth comes from ``"physics_state"``, which every
 env of the package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
 """
 from __future__ import annotations
@@ -58,6 +60,62 @@ def energy(physics_state: torch.Tensor) -> torch.Tensor:
     return torch.cos(theta) + omega ** 2 / (2 * OMEGA0_SQ)
 
 
+class StillUntilFiltered(TensorDictModuleBase):
+    """Action 0 for the first ``k - 1`` decisions after a reset, while the filter's z is still
+    the initial network's guess from too few frames (``"filter_t"`` < k − 1); the actor's action
+    from then on. in_keys: ``"filter_t"``, ``"action"``; out_keys: ``"action"``."""
+
+    def __init__(self, k_init: int):
+        super().__init__()
+        self.k_init = k_init
+        self.in_keys = ["filter_t", "action"]
+        self.out_keys = ["action"]
+
+    def forward(self, tensordict):
+        action = tensordict.get("action")
+        early = (tensordict.get("filter_t") < self.k_init - 1).reshape(*action.shape[:-1], 1)
+        tensordict.set("action", torch.where(early, torch.zeros_like(action), action))
+        return tensordict
+
+
+def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
+    """One standard episode of the deterministic policy from rest at each angle from upright:
+    its return, the decisions with the pole within DMC's 8° and the first one outside. The first
+    k − 1 actions are 0 (:class:`StillUntilFiltered`): before k frames the filter cannot know the
+    pole is at rest, and an actor that pumps on that guess would throw the pole off by itself."""
+    k = agent.world_model.config.k_init
+    policy = TensorDictSequential(OnlineFilter(agent.world_model, agent.obs_key),
+                                  agent.agent.actor, StillUntilFiltered(k), RecordAction(k))
+    sim = agent.eval_env
+    while not hasattr(sim, "sim"):
+        sim = sim.base_env
+    sim = sim.sim
+    dmc_reset, start = sim.reset, {}
+
+    def reset(mode=None):
+        dmc_reset(mode)  # DMC's start and its RNG draws, then the state asked for
+        with sim.physics.reset_context():
+            sim.physics.named.data.qpos["hinge"] = start["theta"]
+            sim.physics.named.data.qvel["hinge"] = 0.0
+
+    sim.reset = reset
+    bound = math.cos(math.radians(8))
+    try:
+        torch.manual_seed(seed)
+        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+            for deg in angles:
+                start["theta"] = math.radians(deg)
+                td = agent.eval_env.rollout(agent.eval_len, policy=policy)
+                up = torch.cos(td["physics_state"][:, 0]) > bound
+                off = int((~up).nonzero()[0]) if not up.all() else up.numel()
+                action = [f"{float(a):+.2f}" for a in td["action"][:6, 0]]
+                print(f"from rest {deg:+5.1f}° off upright: return "
+                      f"{float(td['next', 'reward'].sum()):6.1f}, within 8° {int(up.sum())} of "
+                      f"{up.numel()} decisions, first outside at {off}; actions {' '.join(action)}")
+    finally:
+        sim.reset = dmc_reset
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -65,6 +123,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--every", type=int, default=10, help="decisions between printed rows")
+    parser.add_argument("--upright", type=float, nargs="*", default=(),
+                        help="angles (degrees from upright) to start still at, one episode each")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:  # resume reads (and tidies) a folder: a copy
         shutil.copytree(args.run, f"{tmp}/run", ignore=shutil.ignore_patterns(".replay-live"))
@@ -74,6 +134,8 @@ def main() -> None:
         critic, world_model = agent.agent.critic, agent.world_model
         pump = TensorDictSequential(OnlineFilter(world_model, agent.obs_key), agent.agent.actor,
                                     EnergyPump(), RecordAction(world_model.config.k_init))
+        if args.upright:
+            hold_from_rest(agent, args.upright, args.seed)
         pooled = {}
         for name, policy in (("policy", agent.policy), ("pump", pump)):
             torch.manual_seed(args.seed)
@@ -95,6 +157,8 @@ def main() -> None:
                     rows.append((energy(state), value, actor.abs()))
             pooled[name] = [torch.cat(x) for x in zip(*rows)]
         agent.close()
+    if not args.episodes:
+        return
     print("energy E        " + "".join(f"{name + ' n':>10} {'V(z)':>6}  {'|actor|':>7}"
                                         for name in pooled))
     for low, high in ENERGY_BANDS:
