@@ -13,8 +13,9 @@ pooled, V(z) and the mean |action| in bands of the pendulum's energy E = cos θ 
 (ω₀² = g / l of DMC's pendulum; E = 1 is just enough to reach the top). A critic that values the
 swing-up rises with E below 1; a flat V at low E with actions near 0 is a policy stuck at the
 bottom. ``--upright DEG ...`` also plays one standard episode per angle from rest at that angle
-from upright (the simulator set after DMC's reset): does the policy hold the pole it is given? Works for state and pixel runs (the truth comes from ``"physics_state"``, which every
-env of the package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
+from upright (the simulator set after DMC's reset): does the policy hold the pole it is given?
+Works for state and pixel runs (the truth comes from ``"physics_state"``, which every env of the
+package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
 """
 from __future__ import annotations
 

@@ -4,7 +4,8 @@ Each configuration runs in a fresh process (threads, allocator and oneDNN caches
 a replay of random trajectories, and times: replay sampling, the world-model step (ELBO + reward
 model, backward, Adam), imagination (forward only), the actor-critic step (imagination, λ-returns,
 backward, two Adam steps, target update), the whole update, and one acting decision (online
-filter + actor). Ratios are against the first configuration measured in the same run (by
+filter + actor); for pixels also the frame encoder and decoder alone (forward and backward over
+the batch's frames: the convolutions' share of the world-model step). Ratios are against the first configuration measured in the same run (by
 default the state cpu preset's batch with the thesis' widths, float32 and the env-rollout
 imagination: the update as it was before the speed work, commit 9160586).
 
@@ -41,6 +42,12 @@ CONFIGS = {
     "pixels-cpu-bf16": ("pendulum-pixels", "cpu", "bfloat16", False, {}),
     "state-cpu-bf16-advantage": ("pendulum-state", "cpu", "bfloat16", False, ADVANTAGE),
     "pixels-cpu-bf16-advantage": ("pendulum-pixels", "cpu", "bfloat16", False, ADVANTAGE),
+    # the pixel levers left: half the conv channels, half the windows per batch (both change
+    # what the model learns: measure the quality beside them)
+    "pixels-cpu-bf16-advantage-conv8": ("pendulum-pixels", "cpu", "bfloat16", False,
+                                        dict(ADVANTAGE, conv_channels=(8, 16, 32))),
+    "pixels-cpu-bf16-advantage-b8": ("pendulum-pixels", "cpu", "bfloat16", False,
+                                     dict(ADVANTAGE, batch_size=8)),
     "state-full-f32": ("pendulum-state", "full", "float32", False, {}),
     "state-full-bf16": ("pendulum-state", "full", "bfloat16", False, {}),
     "pixels-full-f32": ("pendulum-pixels", "full", "float32", False, {}),
@@ -48,6 +55,9 @@ CONFIGS = {
 }
 DEFAULT = ["state-thesis-f32-rollout", "state-cpu-f32", "state-cpu-bf16",
            "pixels-thesis-f32-rollout", "pixels-cpu-f32", "pixels-cpu-bf16"]
+
+
+HEADS = {"frames_ms": "of it: conv encoder + decoder"}
 
 
 def _time(fn, reps: int) -> float:
@@ -94,6 +104,18 @@ def measure(name: str, reps: int, threads: int) -> dict:
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             agent.policy(td.clone())
 
+    frames_ms = float("nan")
+    wm = agent.world_model
+    if hasattr(wm, "x_decoder") and batch.get(agent.obs_key).ndim >= 5:
+        frames = batch.get(agent.obs_key)
+        frames = frames.float() / 255 if not frames.is_floating_point() else frames
+
+        def convs():
+            loc, scale = wm.y_encoder(frames)
+            (wm.x_decoder(loc).square().mean() + scale.mean()).backward()
+
+        frames_ms = _time(convs, reps)
+        wm.zero_grad(set_to_none=True)
     row = {
         "config": name, "batch": f"{cfg.batch_size}x{cfg.seq_len}",
         "starts": starts.shape[0], "horizon": cfg.horizon,
@@ -104,6 +126,7 @@ def measure(name: str, reps: int, threads: int) -> dict:
             TensorDict(z=starts.get("z"), batch_size=starts.batch_size)), reps),
         "update_ms": _time(lambda: agent.update(train_agent=True), reps),
         "act_ms": _time(act, reps),
+        "frames_ms": frames_ms,
     }
     return row
 
@@ -129,12 +152,15 @@ def main() -> None:
             raise SystemExit(f"{name} failed:\n{out.stderr[-3000:]}")
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     base = rows[0]["update_ms"]
-    keys = ["sample_ms", "world_model_ms", "imagine_ms", "actor_critic_ms", "update_ms", "act_ms"]
-    print("| config | B x T | " + " | ".join(k[:-3].replace("_", " ") + " (ms)" for k in keys)
+    keys = ["sample_ms", "world_model_ms", "frames_ms", "imagine_ms", "actor_critic_ms",
+            "update_ms", "act_ms"]
+    heads = (HEADS.get(k, k[:-3].replace("_", " ")) + " (ms)" for k in keys)
+    print("| config | B x T | " + " | ".join(heads)
           + f" | updates/s | speed-up vs {rows[0]['config']} |")
     print("|---" * (len(keys) + 4) + "|")
     for r in rows:
-        print(f"| {r['config']} | {r['batch']} | " + " | ".join(f"{r[k]:.1f}" for k in keys)
+        cells = (f"{r[k]:.1f}" if r[k] == r[k] else "–" for k in keys)  # NaN: not measured
+        print(f"| {r['config']} | {r['batch']} | " + " | ".join(cells)
               + f" | {1000.0 / r['update_ms']:.2f} | {base / r['update_ms']:.2f}x |")
 
 
