@@ -81,9 +81,12 @@ class StillUntilFiltered(TensorDictModuleBase):
 
 def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
     """One standard episode of the deterministic policy from rest at each angle from upright:
-    its return, the decisions with the pole within DMC's 8° and the first one outside. The first
-    k − 1 actions are 0 (:class:`StillUntilFiltered`): before k frames the filter cannot know the
-    pole is at rest, and an actor that pumps on that guess would throw the pole off by itself."""
+    its return, the decisions with the pole within DMC's 8° and the first one outside. For the
+    first k − 1 decisions the pole is held still at the start (the simulator set back after each
+    step) and the actions are 0 (:class:`StillUntilFiltered`): before k frames the filter cannot
+    know the pole is at rest, and 0.16 s of falling from 3° already puts the heavy pendulum past
+    what its motor recovers from (a saturated PD controller on the true state holds it from 3°
+    at rest, not after those two decisions)."""
     k = agent.world_model.config.k_init
     policy = TensorDictSequential(OnlineFilter(agent.world_model, agent.obs_key),
                                   agent.agent.actor, StillUntilFiltered(k), RecordAction(k))
@@ -91,15 +94,26 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
     while not hasattr(sim, "sim"):
         sim = sim.base_env
     sim = sim.sim
-    dmc_reset, start = sim.reset, {}
+    dmc_reset, dmc_step, start = sim.reset, sim.step, {}
 
-    def reset(mode=None):
-        dmc_reset(mode)  # DMC's start and its RNG draws, then the state asked for
+    def place():
         with sim.physics.reset_context():
             sim.physics.named.data.qpos["hinge"] = start["theta"]
             sim.physics.named.data.qvel["hinge"] = 0.0
 
-    sim.reset = reset
+    def reset(mode=None):
+        dmc_reset(mode)  # DMC's start and its RNG draws, then the state asked for
+        place()
+        start["pinned"] = k - 1
+
+    def step(action):
+        reward = dmc_step(action)
+        if start["pinned"] > 0:  # still at the start while the filter reads its frames
+            start["pinned"] -= 1
+            place()
+        return reward
+
+    sim.reset, sim.step = reset, step
     bound = math.cos(math.radians(8))
     try:
         torch.manual_seed(seed)
@@ -114,7 +128,7 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
                       f"{float(td['next', 'reward'].sum()):6.1f}, within 8° {int(up.sum())} of "
                       f"{up.numel()} decisions, first outside at {off}; actions {' '.join(action)}")
     finally:
-        sim.reset = dmc_reset
+        sim.reset, sim.step = dmc_reset, dmc_step
 
 
 def main() -> None:
