@@ -52,6 +52,35 @@ def test_imagined_env_rolls_latents_and_lets_gradients_reach_the_actor_only():
     assert prior["z"].shape == (4,)  # no TensorDict: start from N(0, I)
 
 
+def test_transition_mean_steps_with_the_mean_while_the_actor_still_samples():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    wm = world_model()
+    env = LatentImaginationEnv(wm, make_reward_module(4, 1))
+    actor = make_actor(4, env.action_spec)
+    start = TensorDict(z=torch.randn(6, 4), batch_size=[6])
+
+    def roll(fast, seed):
+        torch.manual_seed(seed)
+        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+            if fast:
+                return env.fast_rollout(5, actor, start.clone())
+            return env.rollout(5, policy=actor, auto_reset=False, tensordict=env.reset(start))
+
+    def off_mean(td):  # how far each next z is from the transition's mean
+        loc, _ = wm.latent_transition(td["z"], td["action"])
+        return float((td["next", "z"] - loc).abs().max())
+
+    assert off_mean(roll(True, 0)) > 1e-3  # default: a draw
+    env.transition_mean = True
+    assert env.transition_mean and wm.transition_module().module.mean_only is False
+    for fast in (True, False):
+        a, b = roll(fast, 0), roll(fast, 1)
+        assert off_mean(a) < 1e-5 and off_mean(b) < 1e-5
+        assert not torch.allclose(a["action"], b["action"])  # the actor still samples
+    torch.testing.assert_close(roll(True, 3)["next", "z"], roll(False, 3)["next", "z"])
+
+
 def test_lambda_returns_match_the_closed_form_for_constant_reward_and_value():
     wm = world_model()
     reward = TensorDictModule(_Const(1.0), in_keys=["z", "action"], out_keys=["reward"])

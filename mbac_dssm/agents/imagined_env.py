@@ -35,7 +35,8 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
     The next latent follows the exploration type (``set_exploration_type``): a reparameterised
     draw under ``RANDOM``, the transition's mean under ``DETERMINISTIC`` (and ``MODE``,
-    ``MEAN``), ``default_interaction_type`` when none is set.
+    ``MEAN``), ``default_interaction_type`` when none is set; always the mean with
+    :attr:`transition_mean`.
 
     Keys: observation and state ``latent_key`` ``[d_z]``; ``"action"`` ``[d_u]`` in ``[-1, 1]``;
     the reward model's out key (``"reward"``) ``[1]``: ``r(z_t, u_t)``, the reward of the step
@@ -81,6 +82,16 @@ class LatentImaginationEnv(ModelBasedEnvBase):
     def transition(self) -> TensorDictModule:
         """The world model's transition face (:meth:`MultiLevelDVBF.transition_module`)."""
         return self.world_model.module[1]
+
+    @property
+    def transition_mean(self) -> bool:
+        """Step with the transition's mean whatever the exploration type (the policy still
+        follows it: a sampled actor on noiseless imagined dynamics); default ``False``."""
+        return self.transition.module.mean_only
+
+    @transition_mean.setter
+    def transition_mean(self, value: bool) -> None:
+        self.transition.module.mean_only = bool(value)
 
     @property
     def reward(self) -> TensorDictModule:

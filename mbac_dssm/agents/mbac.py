@@ -129,6 +129,11 @@ class MBACConfig(WorldModelTrainingConfig):
     """imagination horizon H"""
     imagine_starts: int = 256
     """posterior latents of the batch that start imagined rollouts (0: all B x T)"""
+    imagine_transition: Literal["sample", "mean"] = "sample"
+    """the imagined latent steps: sample (a draw from q_trans(z' | z, u), the thesis) or mean
+    (its mean; the actor still samples): the transition's spread, learnt over all the data, can
+    exceed the basin an unstable equilibrium leaves, e.g. the heavy pendulum's ~6° at the top,
+    so that no imagined hold lasts and the critic never values one"""
     imagine_reward_share: float = 0.0
     """share of the imagination starts drawn in proportion to the observed reward of the
     replayed step (with replacement; the rest uniform, as before): on a sparse reward the
@@ -187,7 +192,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "log_every", "collect_workers",
                                                "collect_reset", "actor_objective",
                                                "actor_loc_bound", "expl_epsilon", "reward_from",
-                                               "freeze_reward", "imagine_reward_share")
+                                               "freeze_reward", "imagine_reward_share",
+                                               "imagine_transition")
 
     def __post_init__(self):
         if self.out is None:
@@ -314,6 +320,7 @@ class MBACAgent:
         self.rewo = wm.loss.rewo
         self.imagined = LatentImaginationEnv(self.world_model, self.agent.reward_model,
                                              device=cfg.device)
+        self.imagined.transition_mean = cfg.imagine_transition == "mean"
         ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
                                           horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
                                           entropy_coef=cfg.entropy_coef,

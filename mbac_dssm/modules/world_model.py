@@ -513,10 +513,14 @@ class TransitionFace(nn.Module):
         super().__init__()
         self.world_model = world_model
         self.default_interaction_type = ExplorationType(default_interaction_type)
+        self.mean_only = False
+        """always the mean, whatever the exploration type (a sampled policy beside a noiseless
+        transition: ``LatentImaginationEnv.transition_mean``)"""
 
     def samples(self) -> bool:
-        """Whether a step now draws (``RANDOM``) or takes the mean (any other type)."""
-        return (exploration_type() or self.default_interaction_type) is ExplorationType.RANDOM
+        """Whether a step now draws (``RANDOM``, unless ``mean_only``) or takes the mean."""
+        return (not self.mean_only and (exploration_type() or self.default_interaction_type)
+                is ExplorationType.RANDOM)
 
     def forward(self, z: torch.Tensor, action: torch.Tensor) -> TransitionStep:
         return self.world_model.transition_step(z, action, sample_next=self.samples())
