@@ -3,6 +3,8 @@ episodes, under the run's policy and under an energy pump.
 
     python benchmarks/critic_values.py runs/mbac-heavy --episodes 3
     python benchmarks/critic_values.py runs/mbac-heavy --episodes 0 --upright 0 3 -3 6 10 20
+    python benchmarks/critic_values.py runs/mbac-heavy --episodes 0 --upright 0 \
+        --imagine-hold 60 --base runs/curriculum/state/checkpoint.pt
 
 Plays the run's deterministic policy (the filter and the actor, as the evaluation does) from
 DMC's start, then the same number of episodes under a pump that reads the simulator's state and
@@ -14,6 +16,8 @@ pooled, V(z) and the mean |action| in bands of the pendulum's energy E = cos θ 
 swing-up rises with E below 1; a flat V at low E with actions near 0 is a policy stuck at the
 bottom. ``--upright DEG ...`` also plays one standard episode per angle from rest at that angle
 from upright (the simulator set after DMC's reset): does the policy hold the pole it is given?
+``--imagine-hold H`` then imagines H steps from the first such episode's held posteriors, with
+the actor's and the transition's noise each on or off: does imagination keep the hold?
 Works for state and pixel runs (the truth comes from ``"physics_state"``, which every env of the
 package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
 """
@@ -31,6 +35,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mbac_dssm.agents.mbac import MBACAgent
 from mbac_dssm.agents.online_filter import OnlineFilter, RecordAction
+from mbac_dssm.agents.transfer import world_model_of
 
 OMEGA0_SQ = 9.81 / 0.5  # DMC pendulum: g / l (pole length 0.5 m, the mass at its end)
 ENERGY_BANDS = ((-1.5, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 100.0))
@@ -79,7 +84,7 @@ class StillUntilFiltered(TensorDictModuleBase):
         return tensordict
 
 
-def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
+def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
     """One standard episode of the deterministic policy from rest at each angle from upright:
     its return, the decisions with the pole within DMC's 8° and the first one outside. For the
     first k − 1 decisions the pole is held still at the start (the simulator set back after each
@@ -115,12 +120,14 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
 
     sim.reset, sim.step = reset, step
     bound = math.cos(math.radians(8))
+    episodes = []
     try:
         torch.manual_seed(seed)
         with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
             for deg in angles:
                 start["theta"] = math.radians(deg)
                 td = agent.eval_env.rollout(agent.eval_len, policy=policy)
+                episodes.append(td)
                 up = torch.cos(td["physics_state"][:, 0]) > bound
                 off = int((~up).nonzero()[0]) if not up.all() else up.numel()
                 action = [f"{float(a):+.2f}" for a in td["action"][:6, 0]]
@@ -129,6 +136,59 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> None:
                       f"{up.numel()} decisions, first outside at {off}; actions {' '.join(action)}")
     finally:
         sim.reset, sim.step = dmc_reset, dmc_step
+    return episodes
+
+
+def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
+    """From the posterior z of the decisions where ``episode`` (a real one) has the pole within
+    8° (after its first 20), imagine ``horizon`` steps under the actor and the transition, each
+    drawing or taking its mean, and print the imagined reward per step early and late, V(z) of
+    the held states against holding forever, and, with ``base`` (a state-pendulum world model
+    whose z the run shares, e.g. the curriculum's state stage), the mean |angle| its decoder
+    reads from the imagined z every 5 steps. A hold that the real env keeps and imagination
+    loses is one that the critic cannot value."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import step_mdp
+
+    bound = math.cos(math.radians(8))
+    held = torch.cos(episode["physics_state"][:, 0]) > bound
+    held[:20] = False
+    z = episode["z"][held]
+    if not z.shape[0]:
+        print("imagined hold: the real episode held no decision after its 20th")
+        return
+    actor, env, cfg = agent.agent.actor, agent.imagined, agent.cfg
+
+    def angle(zz):
+        x = base.decode(zz)
+        return float(torch.rad2deg(torch.atan2(x[..., 1], x[..., 0])).abs().mean())
+
+    with torch.no_grad():
+        value = agent.agent.critic(TensorDict(z=z.clone(), batch_size=[z.shape[0]]))
+        print(f"imagined hold from {z.shape[0]} held posteriors: V(z) "
+              f"{float(value.get('state_value').mean()):.1f} (holding forever: "
+              f"{cfg.action_repeat / (1 - cfg.gamma):.0f})")
+        late = max(0, horizon - 15)
+        for actor_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+            for step_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
+                torch.manual_seed(0)
+                td = env.reset(TensorDict(z=z.clone(), batch_size=[z.shape[0]]))
+                rewards, angles = [], []
+                for t in range(horizon):
+                    if base is not None and t % 5 == 0:
+                        angles.append(f"{angle(td['z']):.1f}")
+                    with set_exploration_type(actor_type):
+                        td = actor(td)
+                    with set_exploration_type(step_type):
+                        td = env.step(td)
+                    rewards.append(td["next", "reward"])
+                    td = step_mdp(td)
+                r = torch.stack(rewards, 1)
+                print(f"  actor {'draws' if actor_type is ExplorationType.RANDOM else 'mean '}, "
+                      f"transition {'draws' if step_type is ExplorationType.RANDOM else 'mean '}"
+                      f": reward per step {float(r[:, :15].mean()):.2f} (steps 0-15), "
+                      f"{float(r[:, late:].mean()):.2f} (steps {late}-{horizon})"
+                      + (f"; |angle|° every 5 steps {' '.join(angles)}" if angles else ""))
 
 
 def main() -> None:
@@ -140,6 +200,10 @@ def main() -> None:
     parser.add_argument("--every", type=int, default=10, help="decisions between printed rows")
     parser.add_argument("--upright", type=float, nargs="*", default=(),
                         help="angles (degrees from upright) to start still at, one episode each")
+    parser.add_argument("--imagine-hold", type=int, default=0, metavar="H",
+                        help="with --upright: imagine H steps from the first episode's held z")
+    parser.add_argument("--base", help="state-pendulum checkpoint whose decoder reads the "
+                        "imagined z's angle (the run's z in its coordinates)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:  # resume reads (and tidies) a folder: a copy
         shutil.copytree(args.run, f"{tmp}/run", ignore=shutil.ignore_patterns(".replay-live"))
@@ -150,7 +214,10 @@ def main() -> None:
         pump = TensorDictSequential(OnlineFilter(world_model, agent.obs_key), agent.agent.actor,
                                     EnergyPump(), RecordAction(world_model.config.k_init))
         if args.upright:
-            hold_from_rest(agent, args.upright, args.seed)
+            episodes = hold_from_rest(agent, args.upright, args.seed)
+            if args.imagine_hold:
+                base = world_model_of(args.base)[0] if args.base else None
+                imagined_hold(agent, episodes[0], args.imagine_hold, base)
         pooled = {}
         for name, policy in (("policy", agent.policy), ("pump", pump)):
             torch.manual_seed(args.seed)
