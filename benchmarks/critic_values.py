@@ -169,9 +169,11 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
               f"{float(value.get('state_value').mean()):.1f} (holding forever: "
               f"{cfg.action_repeat / (1 - cfg.gamma):.0f})")
         late = max(0, horizon - 15)
+        run_mean = env.transition_mean  # the run's --imagine-transition, set back below
         for actor_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
             for step_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
                 torch.manual_seed(0)
+                env.transition_mean = step_type is not ExplorationType.RANDOM
                 td = env.reset(TensorDict(z=z.clone(), batch_size=[z.shape[0]]))
                 rewards, angles = [], []
                 for t in range(horizon):
@@ -189,6 +191,7 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
                       f": reward per step {float(r[:, :15].mean()):.2f} (steps 0-15), "
                       f"{float(r[:, late:].mean()):.2f} (steps {late}-{horizon})"
                       + (f"; |angle|° every 5 steps {' '.join(angles)}" if angles else ""))
+        env.transition_mean = run_mean
 
 
 def main() -> None:
