@@ -33,10 +33,11 @@ GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.5, 2.0)
 
 @torch.no_grad()
 def gain_nll(model, ckpt: dict, run: Path, windows: int, seed: int = 0,
-             top: float | None = None) -> dict[float, float]:
+             top: float | None = None) -> tuple[dict[float, float], int]:
     """One-step NLL of the run's posterior z under its transition, for every g of the grid
-    (``model``, ``ckpt``: the run's, from :func:`world_model_of`); with ``top`` (degrees) only
-    the steps that leave a pole within ``top`` of upright (the replay's ``physics_state``)."""
+    (``model``, ``ckpt``: the run's, from :func:`world_model_of`), and the steps averaged; with
+    ``top`` (degrees) only the steps that leave a pole within ``top`` of upright (the replay's
+    ``physics_state``)."""
     replay = ckpt["replay"]
     steps = read_memmap_tree(run / replay["folder"], replay["len"])
     seq_len = ckpt["config"]["seq_len"]

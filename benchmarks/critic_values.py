@@ -95,10 +95,7 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
     k = agent.world_model.config.k_init
     policy = TensorDictSequential(OnlineFilter(agent.world_model, agent.obs_key),
                                   agent.agent.actor, StillUntilFiltered(k), RecordAction(k))
-    sim = agent.eval_env
-    while not hasattr(sim, "sim"):
-        sim = sim.base_env
-    sim = sim.sim
+    sim = agent._sims()["eval_env"]
     dmc_reset, dmc_step, start = sim.reset, sim.step, {}
 
     def place():
@@ -208,6 +205,8 @@ def main() -> None:
     parser.add_argument("--base", help="state-pendulum checkpoint whose decoder reads the "
                         "imagined z's angle (the run's z in its coordinates)")
     args = parser.parse_args()
+    if args.imagine_hold and not args.upright:
+        parser.error("--imagine-hold imagines from an --upright episode: give --upright too")
     with tempfile.TemporaryDirectory() as tmp:  # resume reads (and tidies) a folder: a copy
         shutil.copytree(args.run, f"{tmp}/run", ignore=shutil.ignore_patterns(".replay-live"))
         agent = MBACAgent.resume(f"{tmp}/run")

@@ -5,9 +5,10 @@ a replay of random trajectories, and times: replay sampling, the world-model ste
 model, backward, Adam), imagination (forward only), the actor-critic step (imagination, λ-returns,
 backward, two Adam steps, target update), the whole update, and one acting decision (online
 filter + actor); for pixels also the frame encoder and decoder alone (forward and backward over
-the batch's frames: the convolutions' share of the world-model step). Ratios are against the first configuration measured in the same run (by
-default the state cpu preset's batch with the thesis' widths, float32 and the env-rollout
-imagination: the update as it was before the speed work, commit 9160586).
+the batch's frames: the convolutions' share of the world-model step). Ratios are against the
+first configuration measured in the same run (by default the state cpu preset's batch with the
+thesis' widths, float32 and the env-rollout imagination: the update as it was before the speed
+work, commit 9160586).
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/mbac_update.py --threads 1
     MUJOCO_GL=egl .venv/bin/python benchmarks/mbac_update.py --configs state-cpu-f32 state-full-bf16
@@ -107,8 +108,7 @@ def measure(name: str, reps: int, threads: int) -> dict:
     frames_ms = float("nan")
     wm = agent.world_model
     if hasattr(wm, "x_decoder") and batch.get(agent.obs_key).ndim >= 5:
-        frames = batch.get(agent.obs_key)
-        frames = frames.float() / 255 if not frames.is_floating_point() else frames
+        frames = wm.preprocess(batch.get(agent.obs_key))
 
         def convs():
             loc, scale = wm.y_encoder(frames)
