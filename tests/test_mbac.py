@@ -81,6 +81,55 @@ def test_transition_mean_steps_with_the_mean_while_the_actor_still_samples():
     torch.testing.assert_close(roll(True, 3)["next", "z"], roll(False, 3)["next", "z"])
 
 
+def test_transition_noise_scales_the_draws_spread_and_zero_is_the_mean():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    wm = world_model()
+    env = LatentImaginationEnv(wm, make_reward_module(4, 1))
+    actor = make_actor(4, env.action_spec)
+    start = TensorDict(z=torch.randn(4000, 4), batch_size=[4000])
+
+    def roll(fast, noise):
+        env.transition_noise = noise
+        torch.manual_seed(0)
+        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
+            if fast:
+                return env.fast_rollout(2, actor, start.clone())
+            return env.rollout(2, policy=actor, auto_reset=False, tensordict=env.reset(start))
+
+    def spread(td):  # the standardised deviation from the transition's mean: its std
+        loc, scale = wm.latent_transition(td["z"], td["action"])
+        return float(((td["next", "z"] - loc) / scale).std())
+
+    assert env.transition_noise == 1.0
+    assert spread(roll(True, 1.0)) == pytest.approx(1.0, abs=0.03)
+    for fast in (True, False):
+        assert spread(roll(fast, 0.3)) == pytest.approx(0.3, abs=0.01)
+        assert spread(roll(fast, 0.0)) < 1e-5
+    torch.testing.assert_close(roll(True, 0.3)["next", "z"], roll(False, 0.3)["next", "z"])
+    with pytest.raises(ValueError, match="transition_noise"):
+        env.transition_noise = -0.1
+
+
+def test_imagine_noise_is_checked_and_reaches_the_imagined_env(tmp_path):
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.cli import ConfigError
+
+    def config(**kw):
+        return with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                           out=str(tmp_path / "run"), seed=0, traj_len=20, seq_len=16, init_steps=20,
+                           device="cpu", **kw)
+
+    with pytest.raises(ConfigError, match="--imagine-noise 0.5 .*--imagine-transition mean"):
+        config(imagine_noise=0.5, imagine_transition="mean").validate()
+    with pytest.raises(ConfigError, match="--imagine-noise"):
+        config(imagine_noise=-1.0).validate()
+    agent = MBACAgent(config(imagine_noise=0.25))
+    agent.close()
+    assert agent.imagined.transition_noise == 0.25 and not agent.imagined.transition_mean
+
+
 def test_lambda_returns_match_the_closed_form_for_constant_reward_and_value():
     wm = world_model()
     reward = TensorDictModule(_Const(1.0), in_keys=["z", "action"], out_keys=["reward"])

@@ -134,6 +134,11 @@ class MBACConfig(WorldModelTrainingConfig):
     (its mean; the actor still samples): the transition's spread, learnt over all the data, can
     exceed the basin an unstable equilibrium leaves, e.g. the heavy pendulum's ~6° at the top,
     so that no imagined hold lasts and the critic never values one"""
+    imagine_noise: float = 1.0
+    """the spread of the imagined draws as a multiple of the transition's (with
+    --imagine-transition sample): 1 the thesis' draw, between 0 and 1 a tempered transition
+    that keeps some of the model's uncertainty where the mean alone is optimistic (e.g. fast
+    passes through the top that the mean imagines caught)"""
     imagine_reward_share: float = 0.0
     """share of the imagination starts drawn in proportion to the observed reward of the
     replayed step (with replacement; the rest uniform, as before): on a sparse reward the
@@ -193,7 +198,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "collect_reset", "actor_objective",
                                                "actor_loc_bound", "expl_epsilon", "reward_from",
                                                "freeze_reward", "imagine_reward_share",
-                                               "imagine_transition")
+                                               "imagine_transition", "imagine_noise")
 
     def __post_init__(self):
         if self.out is None:
@@ -205,7 +210,7 @@ class MBACConfig(WorldModelTrainingConfig):
         r = super().ranges()
         return dict(non_negative=(*r["non_negative"], "minutes", "ac_grad_clip", "entropy_coef",
                                   "expl_noise", "warmup_updates", "imagine_starts",
-                                  "actor_loc_bound"),
+                                  "actor_loc_bound", "imagine_noise"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "expl_epsilon", "imagine_reward_share"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
@@ -232,6 +237,9 @@ class MBACConfig(WorldModelTrainingConfig):
         for flag, path in (("--agent-from", self.agent_from), ("--reward-from", self.reward_from)):
             if path and not Path(path).is_file():
                 raise ConfigError(f"{flag} {path}: no such checkpoint")
+        if self.imagine_noise != 1 and self.imagine_transition == "mean":
+            raise ConfigError(f"--imagine-noise {self.imagine_noise} scales the imagined draws, "
+                              "and --imagine-transition mean draws none: give one of them")
         if self.agent_from_reward and not self.agent_from:
             raise ConfigError("--agent-from-reward loads the reward model of --agent-from: give "
                               "--agent-from too (or --reward-from for the reward model alone)")
@@ -321,6 +329,7 @@ class MBACAgent:
         self.imagined = LatentImaginationEnv(self.world_model, self.agent.reward_model,
                                              device=cfg.device)
         self.imagined.transition_mean = cfg.imagine_transition == "mean"
+        self.imagined.transition_noise = cfg.imagine_noise
         ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
                                           horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
                                           entropy_coef=cfg.entropy_coef,
