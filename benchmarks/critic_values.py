@@ -18,6 +18,9 @@ bottom. ``--upright DEG ...`` also plays one standard episode per angle from res
 from upright (the simulator set after DMC's reset): does the policy hold the pole it is given?
 ``--imagine-hold H`` then imagines H steps from the first such episode's held posteriors, with
 the actor's and the transition's noise each on or off: does imagination keep the hold?
+``--imagine-vs-real H`` imagines H steps from every posterior of the policy's episodes with the
+deterministic actor (the one that acted) and sets the imagined reward beside the real reward of
+the episode's next H decisions, in the same energy bands: where is imagination optimistic?
 Works for state and pixel runs (the truth comes from ``"physics_state"``, which every env of the
 package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
 """
@@ -136,6 +139,37 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
     return episodes
 
 
+def imagine(agent: MBACAgent, z: torch.Tensor, horizon: int, actor_type: ExplorationType,
+            step_type: ExplorationType, each=None) -> torch.Tensor:
+    """Imagined rewards ``[N, horizon]`` from latents ``z`` ``[N, d_z]``: the run's actor under
+    ``actor_type`` and its transition under ``step_type`` (a draw at the run's
+    ``--imagine-noise`` under ``RANDOM``, the mean otherwise); ``each(t, z_t)`` sees every
+    imagined latent. Leaves the imagined env's ``transition_mean`` as it was."""
+    from tensordict import TensorDict
+    from torchrl.envs.utils import step_mdp
+
+    actor, env = agent.agent.actor, agent.imagined
+    run_mean = env.transition_mean  # the run's --imagine-transition, set back below
+    env.transition_mean = step_type is not ExplorationType.RANDOM
+    torch.manual_seed(0)
+    td = env.reset(TensorDict(z=z.clone(), batch_size=[z.shape[0]]))
+    rewards = []
+    try:
+        with torch.no_grad():
+            for t in range(horizon):
+                if each is not None:
+                    each(t, td["z"])
+                with set_exploration_type(actor_type):
+                    td = actor(td)
+                with set_exploration_type(step_type):
+                    td = env.step(td)
+                rewards.append(td["next", "reward"].squeeze(-1))
+                td = step_mdp(td)
+    finally:
+        env.transition_mean = run_mean
+    return torch.stack(rewards, 1)
+
+
 def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
     """From the posterior z of the decisions where ``episode`` (a real one) has the pole within
     8° (after its first 20), imagine ``horizon`` steps under the actor and the transition, each
@@ -145,7 +179,6 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
     reads from the imagined z every 5 steps. A hold that the real env keeps and imagination
     loses is one that the critic cannot value."""
     from tensordict import TensorDict
-    from torchrl.envs.utils import step_mdp
 
     bound = math.cos(math.radians(8))
     held = torch.cos(episode["physics_state"][:, 0]) > bound
@@ -154,7 +187,7 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
     if not z.shape[0]:
         print("imagined hold: the real episode held no decision after its 20th")
         return
-    actor, env, cfg = agent.agent.actor, agent.imagined, agent.cfg
+    env, cfg = agent.imagined, agent.cfg
 
     def angle(zz):
         x = base.decode(zz)
@@ -166,29 +199,49 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
               f"{float(value.get('state_value').mean()):.1f} (holding forever: "
               f"{cfg.action_repeat / (1 - cfg.gamma):.0f})")
         late = max(0, horizon - 15)
-        run_mean = env.transition_mean  # the run's --imagine-transition, set back below
         for actor_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
             for step_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
-                torch.manual_seed(0)
-                env.transition_mean = step_type is not ExplorationType.RANDOM
-                td = env.reset(TensorDict(z=z.clone(), batch_size=[z.shape[0]]))
-                rewards, angles = [], []
-                for t in range(horizon):
-                    if base is not None and t % 5 == 0:
-                        angles.append(f"{angle(td['z']):.1f}")
-                    with set_exploration_type(actor_type):
-                        td = actor(td)
-                    with set_exploration_type(step_type):
-                        td = env.step(td)
-                    rewards.append(td["next", "reward"])
-                    td = step_mdp(td)
-                r = torch.stack(rewards, 1)
+                angles = []
+                r = imagine(agent, z, horizon, actor_type, step_type,
+                            None if base is None else
+                            lambda t, zz: t % 5 or angles.append(f"{angle(zz):.1f}"))
                 print(f"  actor {'draws' if actor_type is ExplorationType.RANDOM else 'mean '}, "
                       f"transition {'draws' if step_type is ExplorationType.RANDOM else 'mean '}"
                       f": reward per step {float(r[:, :15].mean()):.2f} (steps 0-15), "
                       f"{float(r[:, late:].mean()):.2f} (steps {late}-{horizon})"
                       + (f"; |angle|° every 5 steps {' '.join(angles)}" if angles else ""))
-        env.transition_mean = run_mean
+
+
+def imagined_against_real(agent: MBACAgent, episodes, horizon: int) -> None:
+    """From each posterior z_t of the real ``episodes`` (the deterministic policy's, t ≥ 20 and
+    H decisions before the end), imagine ``horizon`` steps under the deterministic actor, the
+    transition drawing (its run's spread, ``--imagine-noise``) and taking its mean, and print
+    per energy band of the real state at t the mean imagined reward over the H steps beside the
+    real reward of decisions t … t + H − 1 of the same episode (the same policy acting on the
+    filter's posteriors): the model's closed-loop bias where the critic learns its values."""
+    skip = 20
+    kept = [td for td in episodes if td.shape[0] > skip + horizon]
+    if not kept:
+        print(f"imagine-vs-real: episodes shorter than {skip + horizon} decisions")
+        return
+    starts = [td[skip:td.shape[0] - horizon] for td in kept]
+    real = torch.cat([td["next", "reward"].squeeze(-1).unfold(0, horizon, 1)[skip:-1].mean(-1)
+                      for td in kept])
+    e = torch.cat([energy(td["physics_state"]) for td in starts])
+    z = torch.cat([td["z"] for td in starts])
+    det, rnd = ExplorationType.DETERMINISTIC, ExplorationType.RANDOM
+    imagined = {name: imagine(agent, z, horizon, det, step).mean(-1)
+                for name, step in (("draws", rnd), ("mean", det))}
+    env = agent.imagined
+    print(f"imagined against real reward per decision over {horizon} decisions, from "
+          f"{z.shape[0]} posteriors (transition draws at {env.transition_noise:g} of its spread)")
+    print("energy E           n   real  imagined draws  imagined mean")
+    for low, high in ENERGY_BANDS:
+        m = (e >= low) & (e < high)
+        if m.any():
+            print(f"[{low:+.1f}, {high:+.1f})  {int(m.sum()):6d} {float(real[m].mean()):6.2f}  "
+                  f"{float(imagined['draws'][m].mean()):14.2f}  "
+                  f"{float(imagined['mean'][m].mean()):13.2f}")
 
 
 def main() -> None:
@@ -202,6 +255,9 @@ def main() -> None:
                         help="angles (degrees from upright) to start still at, one episode each")
     parser.add_argument("--imagine-hold", type=int, default=0, metavar="H",
                         help="with --upright: imagine H steps from the first episode's held z")
+    parser.add_argument("--imagine-vs-real", type=int, default=0, metavar="H",
+                        help="imagine H steps from every posterior of the policy's episodes "
+                        "and compare with the real reward of the next H decisions")
     parser.add_argument("--base", help="state-pendulum checkpoint whose decoder reads the "
                         "imagined z's angle (the run's z in its coordinates)")
     args = parser.parse_args()
@@ -220,7 +276,7 @@ def main() -> None:
             if args.imagine_hold:
                 base = world_model_of(args.base)[0] if args.base else None
                 imagined_hold(agent, episodes[0], args.imagine_hold, base)
-        pooled = {}
+        pooled, played = {}, {}
         for name, policy in (("policy", agent.policy), ("pump", pump)):
             torch.manual_seed(args.seed)
             rows = []
@@ -239,7 +295,10 @@ def main() -> None:
                               f"actor {float(actor[s]):+.2f}  V {float(value[s]):7.1f}  "
                               f"reward {float(reward[s:s + args.every].sum()):4.1f}")
                     rows.append((energy(state), value, actor.abs()))
+                    played.setdefault(name, []).append(td)
             pooled[name] = [torch.cat(x) for x in zip(*rows)]
+        if args.imagine_vs_real and args.episodes:
+            imagined_against_real(agent, played["policy"], args.imagine_vs_real)
         agent.close()
     if not args.episodes:
         return
