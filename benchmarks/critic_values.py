@@ -21,6 +21,10 @@ the actor's and the transition's noise each on or off: does imagination keep the
 ``--imagine-vs-real H`` imagines H steps from every posterior of the policy's episodes with the
 deterministic actor (the one that acted) and sets the imagined reward beside the real reward of
 the episode's next H decisions, in the same energy bands: where is imagination optimistic?
+(Beside them the reward model read on the real posteriors: how much of it is the reward's.)
+With ``--base`` it also compares the mean |ω| over those H decisions, real against what the
+base's decoder reads from the imagined latents, and from the transition rolled open loop with
+the actions taken (policy and pump episodes): is the learnt pole as fast as the real one?
 Works for state and pixel runs (the truth comes from ``"physics_state"``, which every env of the
 package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
 """
@@ -212,36 +216,96 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
                       + (f"; |angle|° every 5 steps {' '.join(angles)}" if angles else ""))
 
 
-def imagined_against_real(agent: MBACAgent, episodes, horizon: int) -> None:
+def imagined_against_real(agent: MBACAgent, episodes, horizon: int, base=None) -> None:
     """From each posterior z_t of the real ``episodes`` (the deterministic policy's, t ≥ 20 and
     H decisions before the end), imagine ``horizon`` steps under the deterministic actor, the
     transition drawing (its run's spread, ``--imagine-noise``) and taking its mean, and print
     per energy band of the real state at t the mean imagined reward over the H steps beside the
     real reward of decisions t … t + H − 1 of the same episode (the same policy acting on the
-    filter's posteriors): the model's closed-loop bias where the critic learns its values."""
+    filter's posteriors), and the reward model read on the real posteriors and actions of those
+    decisions: the model's closed-loop bias where the critic learns its values, and how much of
+    it is the reward model's alone. With ``base`` (see :func:`imagined_hold`) also the mean
+    |ω| over the window, the real one against the one the base's decoder reads from the
+    imagined (mean) latents: an imagined pole slower than the real one lingers at the top."""
     skip = 20
     kept = [td for td in episodes if td.shape[0] > skip + horizon]
     if not kept:
         print(f"imagine-vs-real: episodes shorter than {skip + horizon} decisions")
         return
     starts = [td[skip:td.shape[0] - horizon] for td in kept]
-    real = torch.cat([td["next", "reward"].squeeze(-1).unfold(0, horizon, 1)[skip:-1].mean(-1)
-                      for td in kept])
+    from tensordict import TensorDict
+
+    def windows(per_decision):  # the mean over decisions t … t + H − 1, for each start t
+        return per_decision.unfold(0, horizon, 1)[skip:-1].mean(-1)
+
+    real = torch.cat([windows(td["next", "reward"].squeeze(-1)) for td in kept])
+    with torch.no_grad():  # the reward model on the real posteriors and actions
+        modelled = torch.cat([windows(agent.agent.reward_model(
+            TensorDict(z=td["z"], action=td["action"], batch_size=td.batch_size))
+            .get("reward").squeeze(-1)) for td in kept])
     e = torch.cat([energy(td["physics_state"]) for td in starts])
     z = torch.cat([td["z"] for td in starts])
     det, rnd = ExplorationType.DETERMINISTIC, ExplorationType.RANDOM
     imagined = {name: imagine(agent, z, horizon, det, step).mean(-1)
                 for name, step in (("draws", rnd), ("mean", det))}
     env = agent.imagined
+    speed = None
+    if base is not None:  # |ω| over the window: the real one against the imagined (mean) one
+        seen = []
+        imagine(agent, z, horizon + 1, det, det, lambda t, zz: seen.append(base.decode(zz)))
+        x = torch.stack(seen, 1)
+        theta = torch.atan2(x[..., 1], x[..., 0])
+        dt = agent.cfg.action_repeat * 0.02  # DMC pendulum's control step
+        step = torch.remainder(theta.diff(dim=1) + math.pi, 2 * math.pi) - math.pi
+        speed = (torch.cat([windows(td["physics_state"][:, 1].abs()) for td in kept]),
+                 step.abs().mean(-1) / dt)
     print(f"imagined against real reward per decision over {horizon} decisions, from "
           f"{z.shape[0]} posteriors (transition draws at {env.transition_noise:g} of its spread)")
-    print("energy E           n   real  imagined draws  imagined mean")
+    print("energy E           n   real  r(real z)  imagined draws  imagined mean"
+          + ("  |ω| real  |ω| imagined" if speed else ""))
     for low, high in ENERGY_BANDS:
         m = (e >= low) & (e < high)
         if m.any():
             print(f"[{low:+.1f}, {high:+.1f})  {int(m.sum()):6d} {float(real[m].mean()):6.2f}  "
+                  f"{float(modelled[m].mean()):9.2f}  "
                   f"{float(imagined['draws'][m].mean()):14.2f}  "
-                  f"{float(imagined['mean'][m].mean()):13.2f}")
+                  f"{float(imagined['mean'][m].mean()):13.2f}"
+                  + (f"  {float(speed[0][m].mean()):8.2f}  {float(speed[1][m].mean()):12.2f}"
+                     if speed else ""))
+
+
+def open_loop_speed(agent: MBACAgent, episodes, horizon: int, base) -> None:
+    """Per energy band of the real state at t, the real mean |ω| over decisions t … t + H − 1
+    of ``episodes`` against the one the ``base``'s decoder reads from the transition's mean
+    rolled open loop from the posterior z_t with the actions taken: the learnt dynamics' speed
+    at that energy, whatever policy played (the pump's episodes reach every energy)."""
+    wm, dt = agent.world_model, agent.cfg.action_repeat * 0.02  # DMC pendulum's control step
+    real, modelled, e = [], [], []
+    with torch.no_grad():
+        for td in episodes:
+            n = td.shape[0] - horizon
+            if n <= 20:
+                continue
+            z, u = td["z"][20:n], td["action"]
+            plans = torch.stack([u[t:t + horizon] for t in range(20, n)])
+            zs = torch.cat([z.unsqueeze(1), wm.rollout(z, plans)], 1)
+            x = base.decode(zs)
+            step = torch.atan2(x[..., 1], x[..., 0]).diff(dim=1)
+            step = torch.remainder(step + math.pi, 2 * math.pi) - math.pi
+            modelled.append(step.abs().mean(-1) / dt)
+            omega = td["physics_state"][:, 1].abs()
+            real.append(torch.stack([omega[t:t + horizon].mean() for t in range(20, n)]))
+            e.append(energy(td["physics_state"][20:n]))
+    if not real:
+        return
+    real, modelled, e = torch.cat(real), torch.cat(modelled), torch.cat(e)
+    print(f"open loop with the actions taken, {horizon} decisions: mean |ω| (rad/s)")
+    print("energy E           n  real  transition")
+    for low, high in ENERGY_BANDS:
+        m = (e >= low) & (e < high)
+        if m.any():
+            print(f"[{low:+.1f}, {high:+.1f})  {int(m.sum()):6d} {float(real[m].mean()):5.2f}"
+                  f"  {float(modelled[m].mean()):10.2f}")
 
 
 def main() -> None:
@@ -298,7 +362,11 @@ def main() -> None:
                     played.setdefault(name, []).append(td)
             pooled[name] = [torch.cat(x) for x in zip(*rows)]
         if args.imagine_vs_real and args.episodes:
-            imagined_against_real(agent, played["policy"], args.imagine_vs_real)
+            base = world_model_of(args.base)[0] if args.base else None
+            imagined_against_real(agent, played["policy"], args.imagine_vs_real, base)
+            if base is not None:
+                open_loop_speed(agent, played["policy"] + played["pump"], args.imagine_vs_real,
+                                base)
         agent.close()
     if not args.episodes:
         return
