@@ -118,8 +118,8 @@ def test_imagine_noise_is_checked_and_reaches_the_imagined_env(tmp_path):
 
     def config(**kw):
         return with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
-                           out=str(tmp_path / "run"), seed=0, traj_len=20, seq_len=16, init_steps=20,
-                           device="cpu", **kw)
+                           out=str(tmp_path / "run"), seed=0, traj_len=20, seq_len=16,
+                           init_steps=20, device="cpu", **kw)
 
     with pytest.raises(ConfigError, match="--imagine-noise 0.5 .*--imagine-transition mean"):
         config(imagine_noise=0.5, imagine_transition="mean").validate()
