@@ -73,6 +73,12 @@ def energy(physics_state: torch.Tensor) -> torch.Tensor:
     return torch.cos(theta) + omega ** 2 / (2 * OMEGA0_SQ)
 
 
+def bands(e: torch.Tensor):
+    """``(label, mask)`` for each of :data:`ENERGY_BANDS` over the energies ``e``."""
+    for low, high in ENERGY_BANDS:
+        yield f"[{low:+.1f}, {high:+.1f})", (e >= low) & (e < high)
+
+
 class StillUntilFiltered(TensorDictModuleBase):
     """Action 0 for the first ``k - 1`` decisions after a reset, while the filter's z is still
     the initial network's guess from too few frames (``"filter_t"`` < k − 1); the actor's action
@@ -263,10 +269,9 @@ def imagined_against_real(agent: MBACAgent, episodes, horizon: int, base=None) -
           f"{z.shape[0]} posteriors (transition draws at {env.transition_noise:g} of its spread)")
     print("energy E           n   real  r(real z)  imagined draws  imagined mean"
           + ("  |ω| real  |ω| imagined" if speed else ""))
-    for low, high in ENERGY_BANDS:
-        m = (e >= low) & (e < high)
+    for label, m in bands(e):
         if m.any():
-            print(f"[{low:+.1f}, {high:+.1f})  {int(m.sum()):6d} {float(real[m].mean()):6.2f}  "
+            print(f"{label}  {int(m.sum()):6d} {float(real[m].mean()):6.2f}  "
                   f"{float(modelled[m].mean()):9.2f}  "
                   f"{float(imagined['draws'][m].mean()):14.2f}  "
                   f"{float(imagined['mean'][m].mean()):13.2f}"
@@ -301,10 +306,9 @@ def open_loop_speed(agent: MBACAgent, episodes, horizon: int, base) -> None:
     real, modelled, e = torch.cat(real), torch.cat(modelled), torch.cat(e)
     print(f"open loop with the actions taken, {horizon} decisions: mean |ω| (rad/s)")
     print("energy E           n  real  transition")
-    for low, high in ENERGY_BANDS:
-        m = (e >= low) & (e < high)
+    for label, m in bands(e):
         if m.any():
-            print(f"[{low:+.1f}, {high:+.1f})  {int(m.sum()):6d} {float(real[m].mean()):5.2f}"
+            print(f"{label}  {int(m.sum()):6d} {float(real[m].mean()):5.2f}"
                   f"  {float(modelled[m].mean()):10.2f}")
 
 
@@ -372,10 +376,9 @@ def main() -> None:
         return
     print("energy E        " + "".join(f"{name + ' n':>10} {'V(z)':>6}  {'|actor|':>7}"
                                         for name in pooled))
-    for low, high in ENERGY_BANDS:
-        line = f"[{low:+.1f}, {high:+.1f})  "
-        for e, value, actor in pooled.values():
-            m = (e >= low) & (e < high)
+    for per_run in zip(*(bands(e) for e, _, _ in pooled.values())):
+        line = f"{per_run[0][0]}  "
+        for (_, m), (_, value, actor) in zip(per_run, pooled.values()):
             line += (f"{int(m.sum()):10d} {float(value[m].mean()):6.1f}  "
                      f"{float(actor[m].mean()):7.2f}" if m.any() else f"{0:10d} {'–':>6}  {'–':>7}")
         print(line)
