@@ -3,6 +3,7 @@ import dataclasses
 import json
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -432,6 +433,32 @@ def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(
     assert log.count("$ ") == 1
     with pytest.raises(SystemExit, match="unknown methods"):
         compare.main(dataclasses.replace(cfg, methods=("sac",)))
+    # the same finished folders compared by arm (compare_runs: runs launched by hand)
+    from mbac_dssm.cli import ConfigError
+    from mbac_dssm.recipes import compare_runs
+
+    folders = {m: [tmp_path / "cmp" / f"{m}-s{s}" for s in (0, 1)] for m in ("scratch", "bu")}
+    evals = {m: [{row["env_steps"]: row["return_standard"]
+                  for row in json.loads((f / "eval.json").read_text())} for f in fs]
+             for m, fs in folders.items()}
+    target = min(max(curve.values()) for curves in evals.values() for curve in curves)
+    first = {m: [min(step for step, r in curve.items() if r >= target) for curve in curves]
+             for m, curves in evals.items()}
+    by_arm = compare_runs.main(compare_runs.Config(
+        arms=tuple(f"{m}={','.join(map(str, fs))}" for m, fs in folders.items()),
+        reach_return=target, bootstrap_reps=50, out=str(tmp_path / "arms")))
+    assert by_arm["baseline"] == "scratch"  # the first arm
+    for m in folders:
+        assert by_arm["arms"][m]["reach_env_steps"] == first[m]
+        assert by_arm["arms"][m]["eval_return"] == summary["methods"][m]["eval_return"]
+    assert by_arm["arms"]["bu"]["reach_ratio_to_baseline"] == pytest.approx(
+        statistics.median(first["bu"]) / statistics.median(first["scratch"]))
+    assert "| bu |" in (tmp_path / "arms" / "compare.md").read_text()
+    assert (tmp_path / "arms" / "returns.png").stat().st_size > 0
+    for arms, match in ((("bu",), "LABEL=RUN"), (("bu=" + str(tmp_path),), "no summary.json"),
+                        (("a=" + str(folders["bu"][0]), "a=" + str(folders["bu"][1])), "twice")):
+        with pytest.raises(ConfigError, match=match):
+            compare_runs.Config(arms=arms).parsed_arms()
 
 
 def test_return_normalisation_scales_the_actor_loss_by_the_percentile_range():

@@ -21,8 +21,8 @@ def test_every_recipes_help_renders(capsys):
 
     import pytest
 
-    for name in ("compare_mbac", "compare_transfer", "curriculum_mbac", "pendulum_state_mbac",
-                 "pixel_pendulum_mbac", "train_sequence_model"):
+    for name in ("compare_mbac", "compare_runs", "compare_transfer", "curriculum_mbac",
+                 "pendulum_state_mbac", "pixel_pendulum_mbac", "train_sequence_model"):
         cli = importlib.import_module(f"mbac_dssm.recipes.{name}").cli
         with pytest.raises(SystemExit) as exit_:
             cli(argv=["--help"])
