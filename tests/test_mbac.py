@@ -461,6 +461,29 @@ def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(
             compare_runs.Config(arms=arms).parsed_arms()
 
 
+def test_compare_runs_reach_ratio_is_a_bound_where_the_baseline_never_reaches():
+    from mbac_dssm.recipes import compare_runs
+
+    def run(seed, steps, returns):
+        evals = [{"env_steps": s, "return_standard": r} for s, r in zip(steps, returns)]
+        return {"seed": seed, "run": f"r{seed}", "evals": evals,
+                "summary": {"eval_return": returns[-1], "env_steps": steps[-1], "updates": 1}}
+
+    results = {"fresh": [run(0, (20_000, 60_000, 100_000), (40.0, 60.0, 50.0))],
+               "agent": [run(0, (20_000, 24_000, 28_000), (100.0, 600.0, 300.0)),
+                         run(1, (20_000, 24_000), (550.0, 200.0))]}
+    cfg = compare_runs.Config(reach_return=500.0, bootstrap_reps=20)
+    arms = compare_runs.summarise(results, cfg)["arms"]
+    assert arms["agent"]["reach_env_steps"] == [24_000, 20_000]
+    assert arms["fresh"]["reach_env_steps"] == [None]
+    assert arms["agent"]["reach_ratio_to_baseline"] is None
+    assert arms["agent"]["reach_ratio_below"] == pytest.approx(22_000 / 100_000)
+    both = compare_runs.summarise({"fresh": results["agent"][1:], "agent": results["agent"][:1]},
+                                  cfg)["arms"]["agent"]
+    assert both["reach_ratio_to_baseline"] == pytest.approx(24_000 / 20_000)
+    assert both["reach_ratio_below"] is None
+
+
 def test_return_normalisation_scales_the_actor_loss_by_the_percentile_range():
     wm = world_model((2,), d_z=3)
     env = LatentImaginationEnv(wm, make_reward_module(3, 1))

@@ -12,7 +12,8 @@ the pixel agent's actor and critic, Figure 5.9 of the thesis), what
 over an arm's runs), ``returns_iqm.png``, ``compare.json`` and ``compare.md`` with every run's
 final return, the interval estimates of :mod:`mbac_dssm.evaluation.stats` against the
 ``--baseline`` arm (default: the first), and per arm the env steps until the evaluation return
-first reaches ``--reach-return`` (every run, their median) beside its ratio to the baseline's.
+first reaches ``--reach-return`` (every run, their median) beside its ratio to the baseline's
+(a bound, "< x", where no baseline run reached it: the median over its shortest run's env steps).
 Reads each folder's ``summary.json`` and ``eval.json`` (written when a run ends, also when
 ``--minutes`` stops it); the folders are not changed.
 """
@@ -86,6 +87,7 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
                                 baseline=baseline, reps=cfg.bootstrap_reps,
                                 seed=cfg.bootstrap_seed)
     base_median = intervals["reach"][baseline]["median"]
+    base_steps = min(r["summary"]["env_steps"] for r in results[baseline])
     arms = {}
     for arm, runs in results.items():
         median = intervals["reach"][arm]["median"]
@@ -97,6 +99,9 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
             "reach_env_steps": intervals["reach"][arm]["per_run"],
             "reach_ratio_to_baseline": (median / base_median
                                         if median is not None and base_median else None),
+            # the baseline never reached R: the ratio is below median / its shortest run's steps
+            "reach_ratio_below": (median / base_steps
+                                  if median is not None and base_median is None else None),
         }
     return {"baseline": baseline, "reach_return": cfg.reach_return, "arms": arms,
             "intervals": intervals}
@@ -109,15 +114,17 @@ def markdown(summary: dict) -> str:
              f"reach {r:g} per run | median / {base}'s |", "|---|---|---|---|---|---|"]
     for arm, row in summary["arms"].items():
         runs = ", ".join(f"`{run}` ({seed})" for run, seed in zip(row["runs"], row["seeds"]))
-        ratio = row["reach_ratio_to_baseline"]
+        ratio, below = row["reach_ratio_to_baseline"], row["reach_ratio_below"]
+        ratio = f"{ratio:.2f}" if ratio is not None else f"< {below:.2f}" if below else "-"
         lines.append(
             f"| {arm} | {runs} | {', '.join(f'{x:.1f}' for x in row['eval_return'])} | "
             f"{', '.join(f'{s} ({u})' for s, u in zip(row['env_steps'], row['updates']))} | "
             f"{', '.join('never' if s is None else str(s) for s in row['reach_env_steps'])} | "
-            f"{'-' if ratio is None else f'{ratio:.2f}'} |")
+            f"{ratio} |")
     lines += ["", "Returns: the deterministic policy on the standard 1000-env-step episode; "
               "reach: the first evaluation at the return or above (never: not within the run; "
-              "the ratio needs both arms to reach it).", "", "## Interval estimates", "",
+              f"where no {base} run reached it the ratio is a bound: the median over the "
+              f"env steps of {base}'s shortest run).", "", "## Interval estimates", "",
               *interval_markdown(summary["intervals"], score="return", step="env steps")]
     return "\n".join(lines) + "\n"
 
