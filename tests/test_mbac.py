@@ -462,6 +462,7 @@ def test_compare_mbac_runs_methods_in_parallel_reuses_finished_runs_and_reports(
 
 
 def test_compare_runs_reach_ratio_is_a_bound_where_the_baseline_never_reaches():
+    from mbac_dssm.cli import ConfigError
     from mbac_dssm.recipes import compare_runs
 
     def run(seed, steps, returns):
@@ -482,6 +483,12 @@ def test_compare_runs_reach_ratio_is_a_bound_where_the_baseline_never_reaches():
                                   cfg)["arms"]["agent"]
     assert both["reach_ratio_to_baseline"] == pytest.approx(24_000 / 20_000)
     assert both["reach_ratio_below"] is None
+    # sustained: the mean of two consecutive evaluations (600 then 300: 450) never reaches 500
+    sustained = compare_runs.summarise(results, dataclasses.replace(cfg, reach_window=2))
+    assert sustained["arms"]["agent"]["reach_env_steps"] == [None, None]
+    assert "the mean of it and the 1 before it" in compare_runs.markdown(sustained)
+    with pytest.raises(ConfigError, match="--reach-window"):
+        compare_runs.Config(arms=("a=nowhere",), reach_window=0).parsed_arms()
 
 
 def test_return_normalisation_scales_the_actor_loss_by_the_percentile_range():

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from mbac_dssm.evaluation.stats import (interval_report, iqm, iqm_curve, iqm_interval,
-                                        matched_steps, probability_of_improvement,
-                                        reach_summary, steps_to_reach)
+from mbac_dssm.evaluation.stats import (interval_markdown, interval_report, iqm, iqm_curve,
+                                        iqm_interval, matched_steps,
+                                        probability_of_improvement, reach_summary,
+                                        steps_to_reach)
 from mbac_dssm.recipes.sweep import Run, run_sweep
 
 REPS = 200
@@ -68,6 +69,13 @@ def test_steps_to_reach_is_the_first_evaluation_at_the_target_or_better():
     assert steps_to_reach(run, 700.0) == 200  # in step order, not dict order
     assert steps_to_reach(run, 900.0) is None
     assert steps_to_reach({1: 0.5, 2: 0.09, 3: 0.2}, 0.1, higher_is_better=False) == 2
+    # a window of 2: the mean of consecutive evaluations in step order, the window's last step
+    noisy = {300: 800.0, 100: 0.0, 200: 600.0, 400: 650.0}
+    assert steps_to_reach(noisy, 700.0, window=2) == 300  # (600 + 800) / 2
+    assert steps_to_reach(noisy, 750.0, window=2) is None  # 700, 725 at best
+    assert steps_to_reach(noisy, 0.0, window=4) == 400  # the first 3 steps cannot reach
+    with pytest.raises(ValueError, match="window"):
+        steps_to_reach(noisy, 0.0, window=0)
     summary = reach_summary([run, {100: 700.0}, {100: 10.0}, {100: 0.0, 500: 750.0}], 700.0)
     assert summary["per_run"] == [200, 100, None, 500]
     assert (summary["reached"], summary["runs"], summary["median"]) == (3, 4, 200.0)
@@ -87,6 +95,10 @@ def test_improvement_is_measured_at_the_last_step_both_methods_reached():
     assert report["reach"]["scratch"]["reached"] == 0 and report["reach"]["scratch"]["iqm"] is None
     assert report == interval_report(finals, curves, target=40.0, reps=REPS)  # seeded
     json.dumps(report)  # plain numbers only: it goes into compare.json
+    sustained = interval_report(finals, curves, target=40.0, reps=REPS, reach_window=2)
+    assert sustained["reach"]["bu"]["per_run"] == [None, None]  # 27.5 and 33 at best
+    assert "≥ 40 (mean of 2 evaluations)" in "\n".join(
+        interval_markdown(sustained, score="return", step="env steps"))
 
 
 # ---------------------------------------------------------------- the sweep, with cheap commands

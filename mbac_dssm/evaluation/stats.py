@@ -11,7 +11,9 @@ seed one run of the one task:
   of both methods was evaluated at, with its bootstrap interval;
 * **sample-efficiency curves**: the IQM and its interval at every step every run was evaluated at;
 * **steps to reach a score** R: per run the first evaluated step at R or better (None: never),
-  and their median and IQM over the runs that reached it.
+  and their median and IQM over the runs that reached it; with a ``window`` of K, the first step
+  where the mean of it and the K − 1 evaluations before it is (a sustained reach: one noisy
+  evaluation of a few episodes does not place it).
 
 A run's curve is ``{step: score}`` (env steps or updates). Scores are better high unless
 ``higher_is_better=False`` (an MSE), which only turns the probability of improvement and the
@@ -135,21 +137,31 @@ def iqm_curve(curves: Sequence[Curve], *, reps: int = 2000, seed: int = 0,
             "ci_high": ci["x"][1].tolist(), "runs": len(curves)}
 
 
-def steps_to_reach(curve: Curve, target: float, *, higher_is_better: bool = True) -> int | None:
-    """The first evaluated step whose score is at ``target`` or better (None: never)."""
-    for step in sorted(curve):
-        if (curve[step] >= target) if higher_is_better else (curve[step] <= target):
-            return int(step)
+def steps_to_reach(curve: Curve, target: float, *, higher_is_better: bool = True,
+                   window: int = 1) -> int | None:
+    """The first evaluated step whose score is at ``target`` or better (None: never); with a
+    ``window`` of K > 1 the score is the mean of the step's evaluation and the K − 1 before it,
+    so the first K − 1 steps cannot reach."""
+    if window < 1:
+        raise ValueError(f"window must be at least 1, got {window}")
+    steps = sorted(curve)
+    scores = np.asarray([curve[s] for s in steps], dtype=float)
+    for i in range(window - 1, len(steps)):
+        score = scores[i - window + 1:i + 1].mean()
+        if (score >= target) if higher_is_better else (score <= target):
+            return int(steps[i])
     return None
 
 
-def reach_summary(curves: Sequence[Curve], target: float, *,
-                  higher_is_better: bool = True) -> dict:
+def reach_summary(curves: Sequence[Curve], target: float, *, higher_is_better: bool = True,
+                  window: int = 1) -> dict:
     """``steps_to_reach`` of every run (``per_run``), how many ``reached`` of how many ``runs``,
     and the ``median`` and ``iqm`` over the runs that reached (None when none did)."""
-    per_run = [steps_to_reach(c, target, higher_is_better=higher_is_better) for c in curves]
+    per_run = [steps_to_reach(c, target, higher_is_better=higher_is_better, window=window)
+               for c in curves]
     hit = [s for s in per_run if s is not None]
-    return {"target": target, "per_run": per_run, "reached": len(hit), "runs": len(per_run),
+    return {"target": target, "window": window, "per_run": per_run, "reached": len(hit),
+            "runs": len(per_run),
             "median": float(np.median(hit)) if hit else None,
             "iqm": iqm(hit) if hit else None}
 
@@ -157,13 +169,14 @@ def reach_summary(curves: Sequence[Curve], target: float, *,
 def interval_report(finals: Mapping[str, Sequence[float]],
                     curves: Mapping[str, Sequence[Curve]], *, target: float | None,
                     baseline: str = "scratch", higher_is_better: bool = True, reps: int = 2000,
-                    seed: int = 0, confidence: float = 0.95) -> dict:
+                    seed: int = 0, confidence: float = 0.95, reach_window: int = 1) -> dict:
     """Every estimate of the module for a comparison.
 
     Args:
         finals: per method the final score of every run.
         curves: per method every run's ``{step: score}`` evaluations.
         target: the score R of ``reach`` (None: no reach summary).
+        reach_window: ``reach`` on the mean of this many consecutive evaluations.
         baseline: the method the others' probability of improvement is against.
         higher_is_better: False for errors (the improvement is then P(X < Y)).
         reps, seed, confidence: the bootstrap's resamples, seed and coverage.
@@ -179,7 +192,8 @@ def interval_report(finals: Mapping[str, Sequence[float]],
         "final": {m: iqm_interval(xs, **boot) for m, xs in finals.items()},
         "improvement": {},
         "curves": {m: iqm_curve(cs, **boot) for m, cs in curves.items()},
-        "reach": ({m: reach_summary(cs, target, higher_is_better=higher_is_better)
+        "reach": ({m: reach_summary(cs, target, higher_is_better=higher_is_better,
+                                    window=reach_window)
                    for m, cs in curves.items()} if target is not None else {}),
         "baseline": baseline, "higher_is_better": higher_is_better,
         "bootstrap": {**boot, "method": "percentile, stratified over runs (seeds), one task"},
@@ -203,9 +217,11 @@ def interval_markdown(report: dict, *, score: str, step: str) -> list[str]:
     pct = f"{100 * report['bootstrap']['confidence']:.0f} %"
     base, better = report["baseline"], ">" if report["higher_is_better"] else "<"
     target = next((r["target"] for r in report["reach"].values()), None)
+    window = next((r["window"] for r in report["reach"].values()), 1)
+    over = f" (mean of {window} evaluations)" if window > 1 else ""
     lines = [f"| method | IQM of the final {score} ({pct} CI) | P({score} {better} {base}'s) "
              f"at matched {step} ({pct} CI) | {step} to reach {score} "
-             f"{'≥' if report['higher_is_better'] else '≤'} {_num(target)}: median (IQM), "
+             f"{'≥' if report['higher_is_better'] else '≤'} {_num(target)}{over}: median (IQM), "
              f"runs that reached |", "|---|---|---|---|"]
     for method, final in report["final"].items():
         poi = report["improvement"].get(method)

@@ -13,7 +13,9 @@ over an arm's runs), ``returns_iqm.png``, ``compare.json`` and ``compare.md`` wi
 final return, the interval estimates of :mod:`mbac_dssm.evaluation.stats` against the
 ``--baseline`` arm (default: the first), and per arm the env steps until the evaluation return
 first reaches ``--reach-return`` (every run, their median) beside its ratio to the baseline's
-(a bound, "< x", where no baseline run reached it: the median over its shortest run's env steps).
+(a bound, "< x", where no baseline run reached it: the median over its shortest run's env steps);
+``--reach-window K`` asks for the mean of K consecutive evaluations at R instead (a sustained
+reach: evaluations of a few episodes are noisy, one lucky one does not place it).
 Reads each folder's ``summary.json`` and ``eval.json`` (written when a run ends, also when
 ``--minutes`` stops it); the folders are not changed.
 """
@@ -40,11 +42,15 @@ class Config(IntervalConfig):
     """the arm the others are compared with (default: the first)"""
     reach_return: float = 500.0
     """the return R of "env steps to reach R" (the first evaluation at R or more)"""
+    reach_window: int = 1
+    """reach R on the mean of this many consecutive evaluations (the step: the window's last)"""
     out: str = "runs/compare-runs"
     """folder for the figures and the report"""
 
     def parsed_arms(self) -> dict[str, list[Path]]:
         """``{label: [run folder, ...]}`` in the order given; a clear error for a bad entry."""
+        if self.reach_window < 1:
+            raise ConfigError(f"--reach-window must be at least 1, got {self.reach_window}")
         arms: dict[str, list[Path]] = {}
         for arm in self.arms:
             label, sep, folders = arm.partition("=")
@@ -85,7 +91,7 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
     finals = {a: [r["summary"]["eval_return"] for r in runs] for a, runs in results.items()}
     intervals = interval_report(finals, return_curves(results), target=cfg.reach_return,
                                 baseline=baseline, reps=cfg.bootstrap_reps,
-                                seed=cfg.bootstrap_seed)
+                                seed=cfg.bootstrap_seed, reach_window=cfg.reach_window)
     base_median = intervals["reach"][baseline]["median"]
     base_steps = min(r["summary"]["env_steps"] for r in results[baseline])
     arms = {}
@@ -103,12 +109,16 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
             "reach_ratio_below": (median / base_steps
                                   if median is not None and base_median is None else None),
         }
-    return {"baseline": baseline, "reach_return": cfg.reach_return, "arms": arms,
+    return {"baseline": baseline, "reach_return": cfg.reach_return,
+            "reach_window": cfg.reach_window, "arms": arms,
             "intervals": intervals}
 
 
 def markdown(summary: dict) -> str:
-    r, base = summary["reach_return"], summary["baseline"]
+    r, base, window = summary["reach_return"], summary["baseline"], summary["reach_window"]
+    first = ("the first evaluation at the return or above" if window == 1 else
+             f"the first evaluation where the mean of it and the {window - 1} before it is at "
+             "the return or above")
     lines = ["# MBAC runs compared by arm", "",
              f"| arm | runs (seed) | final return per run | env steps, updates | env steps to "
              f"reach {r:g} per run | median / {base}'s |", "|---|---|---|---|---|---|"]
@@ -122,7 +132,7 @@ def markdown(summary: dict) -> str:
             f"{', '.join('never' if s is None else str(s) for s in row['reach_env_steps'])} | "
             f"{ratio} |")
     lines += ["", "Returns: the deterministic policy on the standard 1000-env-step episode; "
-              "reach: the first evaluation at the return or above (never: not within the run; "
+              f"reach: {first} (never: not within the run; "
               f"where no {base} run reached it the ratio is a bound: the median over the "
               f"env steps of {base}'s shortest run).", "", "## Interval estimates", "",
               *interval_markdown(summary["intervals"], score="return", step="env steps")]
