@@ -43,8 +43,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mbac_dssm.agents.mbac import MBACAgent
 from mbac_dssm.agents.online_filter import OnlineFilter, RecordAction
 from mbac_dssm.agents.transfer import world_model_of
+from mbac_dssm.evaluation.reference import UPRIGHT_COS, pendulum_energy
 
-OMEGA0_SQ = 9.81 / 0.5  # DMC pendulum: g / l (pole length 0.5 m, the mass at its end)
 ENERGY_BANDS = ((-1.5, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 100.0))
 
 
@@ -65,12 +65,6 @@ class EnergyPump(TensorDictModuleBase):
         tensordict.set("action", torch.where(omega >= 0, 1.0, -1.0).to(action.dtype)
                        .expand_as(action))
         return tensordict
-
-
-def energy(physics_state: torch.Tensor) -> torch.Tensor:
-    """cos θ + ω² / (2 ω₀²): 1 at the top at rest, −1 at the bottom at rest."""
-    theta, omega = physics_state[..., 0], physics_state[..., 1]
-    return torch.cos(theta) + omega ** 2 / (2 * OMEGA0_SQ)
 
 
 def bands(e: torch.Tensor):
@@ -129,7 +123,7 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
         return reward
 
     sim.reset, sim.step = reset, step
-    bound = math.cos(math.radians(8))
+    bound = UPRIGHT_COS
     episodes = []
     try:
         torch.manual_seed(seed)
@@ -190,7 +184,7 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
     loses is one that the critic cannot value."""
     from tensordict import TensorDict
 
-    bound = math.cos(math.radians(8))
+    bound = UPRIGHT_COS
     held = torch.cos(episode["physics_state"][:, 0]) > bound
     held[:20] = False
     z = episode["z"][held]
@@ -249,7 +243,7 @@ def imagined_against_real(agent: MBACAgent, episodes, horizon: int, base=None) -
         modelled = torch.cat([windows(agent.agent.reward_model(
             TensorDict(z=td["z"], action=td["action"], batch_size=td.batch_size))
             .get("reward").squeeze(-1)) for td in kept])
-    e = torch.cat([energy(td["physics_state"]) for td in starts])
+    e = torch.cat([pendulum_energy(td["physics_state"]) for td in starts])
     z = torch.cat([td["z"] for td in starts])
     det, rnd = ExplorationType.DETERMINISTIC, ExplorationType.RANDOM
     imagined = {name: imagine(agent, z, horizon, det, step).mean(-1)
@@ -300,7 +294,7 @@ def open_loop_speed(agent: MBACAgent, episodes, horizon: int, base) -> None:
             modelled.append(step.abs().mean(-1) / dt)
             omega = td["physics_state"][:, 1].abs()
             real.append(torch.stack([omega[t:t + horizon].mean() for t in range(20, n)]))
-            e.append(energy(td["physics_state"][20:n]))
+            e.append(pendulum_energy(td["physics_state"][20:n]))
     if not real:
         return
     real, modelled, e = torch.cat(real), torch.cat(modelled), torch.cat(e)
@@ -362,7 +356,7 @@ def main() -> None:
                               f"ω {float(state[s, 1]):+5.1f}  a {float(action[s]):+.2f}  "
                               f"actor {float(actor[s]):+.2f}  V {float(value[s]):7.1f}  "
                               f"reward {float(reward[s:s + args.every].sum()):4.1f}")
-                    rows.append((energy(state), value, actor.abs()))
+                    rows.append((pendulum_energy(state), value, actor.abs()))
                     played.setdefault(name, []).append(td)
             pooled[name] = [torch.cat(x) for x in zip(*rows)]
         if args.imagine_vs_real and args.episodes:

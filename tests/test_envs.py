@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import GymEnv, ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
@@ -105,6 +106,32 @@ def test_heavy_pendulum_responds_differently_to_the_same_torque():
     assert light > 0.02
     # twice the mass and inertia: the same torque moves it about half as much
     assert 0.35 < heavy / light < 0.65
+
+
+def test_reference_controller_swings_both_poles_up_and_a_pump_alone_never_holds():
+    """The true-state reference (evaluation.reference) earns most of an episode from DMC's start
+    on the light and the heavy pole, the heavy one later; a pump that never stops nor catches
+    (a = sign ω throughout) spins the pole through the top: little reward."""
+    from mbac_dssm.evaluation.reference import SwingUpController, play, pendulum_energy
+
+    assert pendulum_energy(torch.tensor([[0.0, 0.0], [np.pi, 0.0]])).tolist() == [1.0, -1.0]
+    at_rest = SwingUpController()(TensorDict(physics_state=torch.tensor([[np.pi, 0.0]]),
+                                             batch_size=[1]))["action"]
+    assert at_rest.tolist() == [[1.0]]  # pushes from the bottom at rest
+    near_top = SwingUpController(kp=10.0, kd=2.0)(
+        TensorDict(physics_state=torch.tensor([[0.05, -0.1]]), batch_size=[1]))["action"]
+    assert float(near_top) == pytest.approx(-10.0 * 0.05 + 2.0 * 0.1, abs=1e-6)  # the PD law
+    times = {}
+    for mass in (1.0, 2.0):
+        returns, times[mass] = play(make_env("pendulum-state", mass_scale=mass, seed=0),
+                                    SwingUpController(), episodes=2)
+        assert min(returns) > 550, (mass, returns)
+        pump, _ = play(make_env("pendulum-state", mass_scale=mass, seed=0),
+                       SwingUpController(catch_deg=1.0, energy_target=float("inf")), episodes=1)
+        assert pump[0] < 100, (mass, pump)
+    assert sum(times[2.0]) > sum(times[1.0])  # the weaker motor (per inertia) pumps longer
+    with pytest.raises(ValueError, match="catch_deg"):
+        SwingUpController(catch_deg=0.0)
 
 
 def test_heavy_pendulum_has_a_different_background():

@@ -1,0 +1,85 @@
+"""A controller that knows the pendulum: the reference ceiling of the agents' returns.
+
+:class:`SwingUpController` reads the simulator's true state (``"physics_state"``: θ, θ = 0
+upright, and ω; every env of the package carries it) and acts once per decision like the agents:
+below the catch angle it pumps energy bang-bang, a = sign(ω) (a = +1 at rest) while
+E = cos θ + ω² / (2 ω₀²) < ``energy_target`` and a = 0 above it; within the catch angle of
+upright a saturated PD law a = clip(−k_p θ − k_d ω, −1, 1) catches and holds. It is not optimal;
+it says what return a simple controller with the true state earns on the same env, start states
+and reward (``benchmarks/swingup_reference.py`` tunes its gains per pole and prints the figures).
+
+Example:
+    >>> from mbac_dssm.envs import make_env
+    >>> env = make_env("pendulum-state", seed=0)
+    >>> returns, times = play(env, SwingUpController(kp=10.0, kd=2.0), episodes=1)
+    >>> returns[0] > 500, times[0] < 100
+    (True, True)
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+
+PENDULUM_OMEGA0_SQ = 9.81 / 0.5
+"""DMC's pendulum: g / l (pole length 0.5 m, the mass at its end)"""
+UPRIGHT_COS = math.cos(math.radians(8))
+"""DMC's swing-up reward: 1 per control step with the pole within 8° of upright"""
+
+
+def pendulum_energy(physics_state: torch.Tensor) -> torch.Tensor:
+    """cos θ + ω² / (2 ω₀²) of ``[..., (θ, ω)]``: 1 at the top at rest, −1 at the bottom."""
+    theta, omega = physics_state[..., 0], physics_state[..., 1]
+    return torch.cos(theta) + omega ** 2 / (2 * PENDULUM_OMEGA0_SQ)
+
+
+class SwingUpController(TensorDictModuleBase):
+    """Energy pump below the catch angle, saturated PD within it, on the true state.
+
+    Args:
+        kp, kd: the PD law's gains per radian and per rad/s.
+        catch_deg: the angle from upright within which the PD law acts.
+        energy_target: the pump stops at this energy (1: just enough to reach the top).
+
+    in_keys: ``"physics_state"`` (θ, ω); out_keys: ``"action"`` (shape ``[..., 1]``).
+    """
+
+    def __init__(self, kp: float = 10.0, kd: float = 2.0, catch_deg: float = 20.0,
+                 energy_target: float = 1.0):
+        super().__init__()
+        if not 0.0 < catch_deg < 180.0:
+            raise ValueError(f"catch_deg must lie in (0, 180), got {catch_deg}")
+        self.kp, self.kd, self.energy_target = kp, kd, energy_target
+        self.catch_cos = math.cos(math.radians(catch_deg))
+        self.in_keys, self.out_keys = ["physics_state"], ["action"]
+
+    def forward(self, tensordict):
+        state = tensordict.get("physics_state")
+        theta = torch.remainder(state[..., :1] + math.pi, 2 * math.pi) - math.pi  # [−π, π)
+        omega = state[..., 1:2]
+        below = pendulum_energy(state).unsqueeze(-1) < self.energy_target
+        pump = torch.where(omega >= 0, 1.0, -1.0) * below
+        catch = (-self.kp * theta - self.kd * omega).clamp(-1.0, 1.0)
+        tensordict.set("action", torch.where(torch.cos(theta) > self.catch_cos, catch, pump))
+        return tensordict
+
+
+def swing_up_time(physics_state: torch.Tensor) -> int:
+    """Decisions of an episode ``[T, (θ, ω)]`` until the pole stays within 8° of upright for
+    the rest of it (T where it ends outside)."""
+    outside = (torch.cos(physics_state[:, 0]) <= UPRIGHT_COS).nonzero()
+    return int(outside[-1]) + 1 if len(outside) else 0
+
+
+@torch.no_grad()
+def play(env: EnvBase, controller, episodes: int) -> tuple[list[float], list[int]]:
+    """The returns and :func:`swing_up_time` of ``episodes`` episodes of ``env`` (one env, its
+    ``max_steps`` decisions each) under ``controller``."""
+    returns, times = [], []
+    for _ in range(episodes):
+        td = env.rollout(env.max_steps, policy=controller, break_when_any_done=False)
+        returns.append(float(td["next", "reward"].sum()))
+        times.append(swing_up_time(td["next", "physics_state"]))
+    return returns, times
