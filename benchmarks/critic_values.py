@@ -9,7 +9,10 @@ episodes, under the run's policy and under an energy pump.
 Plays the run's deterministic policy (the filter and the actor, as the evaluation does) from
 DMC's start, then the same number of episodes under a pump that reads the simulator's state and
 pushes with the swing, a = sign(ω) (the filter still runs, so V(z) is the critic's value of the
-posterior it would act on). Per episode it prints every 10th decision's cos θ (θ = 0 upright),
+posterior it would act on; ``--no-pump``: the policy's episodes only). Per episode it prints
+its return, the decision from which the pole stays within DMC's 8° of upright (the swing-up
+time) and how often it entered that band (1: caught at the first pass), then every 10th
+decision's cos θ (θ = 0 upright),
 ω, the action taken, the actor's action, V(z) and the reward over the next 10 decisions; then,
 pooled, V(z) and the mean |action| in bands of the pendulum's energy E = cos θ + ω²/(2 ω₀²)
 (ω₀² = g / l of DMC's pendulum; E = 1 is just enough to reach the top). A critic that values the
@@ -43,7 +46,8 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from mbac_dssm.agents.mbac import MBACAgent
 from mbac_dssm.agents.online_filter import OnlineFilter, RecordAction
 from mbac_dssm.agents.transfer import world_model_of
-from mbac_dssm.evaluation.reference import UPRIGHT_COS, pendulum_energy
+from mbac_dssm.evaluation.reference import (UPRIGHT_COS, pendulum_energy, swing_up_time,
+                                            top_entries)
 
 ENERGY_BANDS = ((-1.5, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 100.0))
 
@@ -312,6 +316,8 @@ def main() -> None:
     parser.add_argument("run", help="an MBAC run folder on a pendulum task (state or pixels)")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--no-pump", action="store_true",
+                        help="play the policy's episodes only, not the pump's")
     parser.add_argument("--every", type=int, default=10, help="decisions between printed rows")
     parser.add_argument("--upright", type=float, nargs="*", default=(),
                         help="angles (degrees from upright) to start still at, one episode each")
@@ -339,9 +345,10 @@ def main() -> None:
                 base = world_model_of(args.base)[0] if args.base else None
                 imagined_hold(agent, episodes[0], args.imagine_hold, base)
         pooled, played = {}, {}
-        for name, policy in (("policy", agent.policy), ("pump", pump)):
+        policies = {"policy": agent.policy, **({} if args.no_pump else {"pump": pump})}
+        for name, policy in policies.items():
             torch.manual_seed(args.seed)
-            rows = []
+            rows, times, entries = [], [], []
             with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
                 for i in range(args.episodes):
                     td = agent.eval_env.rollout(agent.eval_len, policy=policy)
@@ -349,8 +356,12 @@ def main() -> None:
                     state, reward = td["physics_state"], td["next", "reward"].squeeze(-1)
                     action = td["action"].squeeze(-1)
                     actor = td.get("actor_action", td["action"]).squeeze(-1)
+                    times.append(swing_up_time(td["next", "physics_state"]))
+                    entries.append(top_entries(td["next", "physics_state"]))
                     print(f"{name}, episode {i}: start {math.degrees(float(state[0, 0])):.0f}°, "
-                          f"return {float(reward.sum()):.1f}")
+                          f"return {float(reward.sum()):.1f}, within 8° for good from decision "
+                          f"{times[-1]} of {reward.shape[0]}, entered the 8° band "
+                          f"{entries[-1]} time(s)")
                     for s in range(0, reward.shape[0], args.every):
                         print(f"  {s:3d}: cos θ {math.cos(float(state[s, 0])):+.2f}  "
                               f"ω {float(state[s, 1]):+5.1f}  a {float(action[s]):+.2f}  "
@@ -359,11 +370,15 @@ def main() -> None:
                     rows.append((pendulum_energy(state), value, actor.abs()))
                     played.setdefault(name, []).append(td)
             pooled[name] = [torch.cat(x) for x in zip(*rows)]
+            if times:
+                print(f"{name}: within 8° for good from decision {sum(times) / len(times):.0f} "
+                      f"[{min(times)}, {max(times)}] (mean [min, max]); entries into the band "
+                      f"{sum(entries) / len(entries):.1f} (a catch at the first pass: 1)")
         if args.imagine_vs_real and args.episodes:
             base = world_model_of(args.base)[0] if args.base else None
             imagined_against_real(agent, played["policy"], args.imagine_vs_real, base)
             if base is not None:
-                open_loop_speed(agent, played["policy"] + played["pump"], args.imagine_vs_real,
+                open_loop_speed(agent, played["policy"] + played.get("pump", []), args.imagine_vs_real,
                                 base)
         agent.close()
     if not args.episodes:

@@ -112,7 +112,8 @@ def test_reference_controller_swings_both_poles_up_and_a_pump_alone_never_holds(
     """The true-state reference (evaluation.reference) earns most of an episode from DMC's start
     on the light and the heavy pole, the heavy one later; a pump that never stops nor catches
     (a = sign ω throughout) spins the pole through the top: little reward."""
-    from mbac_dssm.evaluation.reference import SwingUpController, play, pendulum_energy
+    from mbac_dssm.evaluation.reference import (SwingUpController, pendulum_energy, play,
+                                                swing_up_time, top_entries)
 
     assert pendulum_energy(torch.tensor([[0.0, 0.0], [np.pi, 0.0]])).tolist() == [1.0, -1.0]
     at_rest = SwingUpController()(TensorDict(physics_state=torch.tensor([[np.pi, 0.0]]),
@@ -132,6 +133,11 @@ def test_reference_controller_swings_both_poles_up_and_a_pump_alone_never_holds(
     assert sum(times[2.0]) > sum(times[1.0])  # the weaker motor (per inertia) pumps longer
     with pytest.raises(ValueError, match="catch_deg"):
         SwingUpController(catch_deg=0.0)
+    # a pass that falls (decision 1), a catch from decision 4 on: up for good from 4, two entries
+    theta = torch.tensor([3.0, 0.05, 1.0, 2.0, -0.1, 0.02, 0.0])
+    episode = torch.stack([theta, torch.zeros_like(theta)], dim=-1)
+    assert (swing_up_time(episode), top_entries(episode)) == (4, 2)
+    assert (swing_up_time(episode[:3]), top_entries(episode[4:])) == (3, 1)
 
 
 def test_heavy_pendulum_has_a_different_background():

@@ -73,6 +73,13 @@ def swing_up_time(physics_state: torch.Tensor) -> int:
     return int(outside[-1]) + 1 if len(outside) else 0
 
 
+def top_entries(physics_state: torch.Tensor) -> int:
+    """How often an episode ``[T, (θ, ω)]`` enters the 8° band around upright (a start inside
+    it counts): one for a swing-up caught at its first pass, more for each pass that fell."""
+    up = torch.cos(physics_state[:, 0]) > UPRIGHT_COS
+    return int(up[0]) + int((up[1:] & ~up[:-1]).sum())
+
+
 @torch.no_grad()
 def play(env: EnvBase, controller, episodes: int) -> tuple[list[float], list[int]]:
     """The returns and :func:`swing_up_time` of ``episodes`` episodes of ``env`` (one env, its
