@@ -127,7 +127,6 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
         return reward
 
     sim.reset, sim.step = reset, step
-    bound = UPRIGHT_COS
     episodes = []
     try:
         torch.manual_seed(seed)
@@ -136,7 +135,7 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
                 start["theta"] = math.radians(deg)
                 td = agent.eval_env.rollout(agent.eval_len, policy=policy)
                 episodes.append(td)
-                up = torch.cos(td["physics_state"][:, 0]) > bound
+                up = torch.cos(td["physics_state"][:, 0]) > UPRIGHT_COS
                 off = int((~up).nonzero()[0]) if not up.all() else up.numel()
                 action = [f"{float(a):+.2f}" for a in td["action"][:6, 0]]
                 print(f"from rest {deg:+5.1f}° off upright: return "
@@ -188,8 +187,7 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
     loses is one that the critic cannot value."""
     from tensordict import TensorDict
 
-    bound = UPRIGHT_COS
-    held = torch.cos(episode["physics_state"][:, 0]) > bound
+    held = torch.cos(episode["physics_state"][:, 0]) > UPRIGHT_COS
     held[:20] = False
     z = episode["z"][held]
     if not z.shape[0]:
@@ -378,8 +376,8 @@ def main() -> None:
             base = world_model_of(args.base)[0] if args.base else None
             imagined_against_real(agent, played["policy"], args.imagine_vs_real, base)
             if base is not None:
-                open_loop_speed(agent, played["policy"] + played.get("pump", []), args.imagine_vs_real,
-                                base)
+                open_loop_speed(agent, played["policy"] + played.get("pump", []),
+                                args.imagine_vs_real, base)
         agent.close()
     if not args.episodes:
         return
