@@ -86,12 +86,21 @@ def _default(f: dataclasses.Field):
     return None
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends ``(default: ...)`` unless the field's docstring already says its default in words
+    (``"(default: the saved one)"``, where the parser's value is a ``None`` placeholder)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        return text if "(default:" in text else super()._get_help_string(action)
+
+
 def build_parser(cls: type, *, description: str | None = None, defaults: dict | None = None,
                  add_help: bool = True) -> argparse.ArgumentParser:
     """An ``argparse`` parser with one ``--flag`` per field of dataclass ``cls``; ``defaults``
     replace the dataclass' own defaults (a preset's values)."""
     parser = argparse.ArgumentParser(description=description, add_help=add_help,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=_HelpFormatter)
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
     defaults = defaults or {}

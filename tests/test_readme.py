@@ -28,3 +28,18 @@ def test_every_recipes_help_renders(capsys):
             cli(argv=["--help"])
         assert exit_.value.code == 0, name
         assert "usage:" in capsys.readouterr().out, name
+
+
+def test_help_says_each_default_once(capsys):
+    """A flag whose docstring says its default in words gets no ``(default: None)`` after it;
+    one whose docstring does not gets the parser's value appended."""
+    import pytest
+
+    from mbac_dssm.recipes.pixel_pendulum_mbac import cli
+
+    with pytest.raises(SystemExit):
+        cli(argv=["--resume", "some-run", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "counted from the run's start (default: the saved one)" in text
+    assert "(default: the saved one) (default: None)" not in text
+    assert "show tqdm progress bars (default: True)" in text
