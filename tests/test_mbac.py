@@ -237,6 +237,28 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
     assert {"psi_star", "fisher", "agent", "world_model_config"} <= set(after)
 
 
+@pytest.mark.parametrize("minutes, expected", [(0.5, 300), (60.0, 2000), (0.0, 2000)])
+def test_progress_bar_total_is_the_env_steps_the_minutes_let_the_run_reach(tmp_path, minutes,
+                                                                          expected):
+    """At a steady 10 env steps per second a 30-second cap ends a 2000-env-step run at 300: the
+    bar says 300 (its ETA the cap's), not 2000; without a binding cap it keeps --env-steps."""
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.recipes.logs import make_logger
+    from mbac_dssm.recipes.pixel_pendulum_mbac import Progress
+
+    cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                      out=str(tmp_path / "run"), seed=0, traj_len=20, seq_len=16, init_steps=60,
+                      device="cpu", env_steps=2000, minutes=minutes, progress=True)
+    agent = MBACAgent(cfg)
+    progress = Progress(agent, make_logger(cfg, agent.out), clock=lambda: agent.env_steps / 10)
+    agent.collect_warmup(on_trajectory=progress.collected)
+    progress.close()
+    agent.close()
+    assert agent.env_steps == 60 * cfg.action_repeat < expected
+    assert progress.bar.total == expected
+
+
 def _tiny_state_base(tmp_path):
     """A 4-update pendulum-state sequence model (d_y 4, d_z 3) with ψ* and F at tmp_path/base."""
     from mbac_dssm.agents.presets import sequence_model_defaults, with_preset

@@ -18,6 +18,7 @@ beside the model's reconstruction).
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -80,6 +81,7 @@ def main(cfg: MBACConfig | Resume) -> dict:
 
     collector = agent.collector()
     trajectories = iter(collector)
+    progress.pace_from_here()
     while agent.env_steps < cfg.env_steps and not progress.out_of_time():  # line 12
         while agent.cycle_updates < agent.updates_per_cycle:  # lines 6-11: model, policy, critic
             progress.updated(agent.update(train_agent=True))
@@ -96,16 +98,31 @@ def main(cfg: MBACConfig | Resume) -> dict:
 class Progress:
     """The run's bar (real budget: env steps, and minutes when capped), logged rows every
     ``log_every`` updates, evaluations every ``eval_every`` env steps, checkpoints (with the
-    logger's state) every ``checkpoint_every`` updates."""
+    logger's state) every ``checkpoint_every`` updates.
+
+    With ``--minutes`` the bar's total is the env steps the run will reach: ``--env-steps``, or
+    fewer where the minutes left, at the pace of the last ``pace_window`` trajectories, end the
+    run first; so its percentage and ETA are the run's, not those of an ``--env-steps`` the cap
+    never lets it reach."""
+
+    pace_window = 20
 
     def __init__(self, agent: MBACAgent, logger, clock: Clock):
         self.agent, self.logger, self.clock = agent, logger, clock
         cfg = agent.cfg
         self.bar = tqdm(total=cfg.env_steps, initial=agent.env_steps, unit="env step",
                         desc=f"MBAC {cfg.env} {cfg.method}", disable=not cfg.progress)
+        self.paces: collections.deque[tuple[float, int]] = collections.deque(
+            maxlen=self.pace_window + 1)
+        self.pace_from_here()
         self.next_eval = (agent.env_steps // cfg.eval_every + 1) * cfg.eval_every
         self.postfix: dict[str, str] = {}
         self.saved_at = (agent.updates, agent.env_steps) if agent.counters["episodes"] else None
+
+    def pace_from_here(self) -> None:
+        """Measure the pace from now on (the main loop's: warm-up data comes without updates)."""
+        self.paces.clear()
+        self.paces.append((self.clock(), self.agent.env_steps))
 
     def out_of_time(self) -> bool:
         minutes = self.agent.cfg.minutes
@@ -136,9 +153,21 @@ class Progress:
 
     def collected(self) -> None:
         agent = self.agent
+        self.paces.append((self.clock(), agent.env_steps))
+        self._fit_total()
         self.bar.update(agent.env_steps - self.bar.n)
         if agent.env_steps >= self.next_eval and agent.updates > 0:
             self.evaluated()
+
+    def _fit_total(self) -> None:
+        """The bar's total: the env steps reached when ``--env-steps`` or ``--minutes`` ends the
+        run, whichever comes first at the recent pace."""
+        cfg = self.agent.cfg
+        (t0, n0), (t1, n1) = self.paces[0], self.paces[-1]
+        if not cfg.minutes or t1 <= t0 or n1 <= n0:
+            return
+        left = max(0.0, 60 * cfg.minutes - t1)
+        self.bar.total = min(cfg.env_steps, n1 + int((n1 - n0) / (t1 - t0) * left))
 
     def evaluated(self) -> None:
         agent = self.agent
@@ -161,6 +190,9 @@ class Progress:
         self.bar.set_postfix(self.postfix, refresh=False)
 
     def close(self) -> None:
+        if self.out_of_time():  # the minutes are spent: the env steps reached were the budget's
+            self.bar.total = self.bar.n
+            self.bar.refresh()
         self.bar.close()
 
 
