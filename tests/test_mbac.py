@@ -237,11 +237,13 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
     assert {"psi_star", "fisher", "agent", "world_model_config"} <= set(after)
 
 
-@pytest.mark.parametrize("minutes, expected", [(0.5, 300), (60.0, 2000), (0.0, 2000)])
+@pytest.mark.parametrize("minutes, expected, eta", [(0.5, 300, "00:06"), (60.0, 2000, "02:56"),
+                                                    (0.0, 2000, "02:56")])
 def test_progress_bar_total_is_the_env_steps_the_minutes_let_the_run_reach(tmp_path, minutes,
-                                                                          expected):
+                                                                          expected, eta):
     """At a steady 10 env steps per second a 30-second cap ends a 2000-env-step run at 300: the
-    bar says 300 (its ETA the cap's), not 2000; without a binding cap it keeps --env-steps."""
+    bar says 300, not 2000, and its ETA is the cap's 6 seconds left (at 240 env steps, 24 s);
+    without a binding cap it keeps --env-steps, 176 s away at that pace."""
     from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.recipes.logs import make_logger
@@ -252,11 +254,15 @@ def test_progress_bar_total_is_the_env_steps_the_minutes_let_the_run_reach(tmp_p
                       device="cpu", env_steps=2000, minutes=minutes, progress=True)
     agent = MBACAgent(cfg)
     progress = Progress(agent, make_logger(cfg, agent.out), clock=lambda: agent.env_steps / 10)
+    assert "<?, ?env step/s" in progress.bar.format_meter(**progress.bar.format_dict)
+    progress.pace_from_here()  # the warm-up collection stands in for the main loop's trajectories
     agent.collect_warmup(on_trajectory=progress.collected)
+    meter = progress.bar.format_meter(**progress.bar.format_dict)
     progress.close()
     agent.close()
     assert agent.env_steps == 60 * cfg.action_repeat < expected
     assert progress.bar.total == expected
+    assert f"<{eta}, 10.00env step/s" in meter, meter
 
 
 def _tiny_state_base(tmp_path):

@@ -95,6 +95,19 @@ def main(cfg: MBACConfig | Resume) -> dict:
     return summary
 
 
+class PacedBar(tqdm):
+    """A bar whose rate, and so its ETA, is ``pace`` (env steps per second of the run's clock),
+    not tqdm's smoothed rate of its own refreshes: with a binding ``--minutes`` cap the ETA is
+    the cap's minutes left. ``0`` (until the main loop's first trajectory) shows both as '?':
+    the warm-up's pace says nothing of the main loop's."""
+
+    pace = 0.0
+
+    @property
+    def format_dict(self):
+        return {**super().format_dict, "rate": self.pace}
+
+
 class Progress:
     """The run's bar (real budget: env steps, and minutes when capped), logged rows every
     ``log_every`` updates, evaluations every ``eval_every`` env steps, checkpoints (with the
@@ -103,24 +116,25 @@ class Progress:
     With ``--minutes`` the bar's total is the env steps the run will reach: ``--env-steps``, or
     fewer where the minutes left, at the pace of the last ``pace_window`` trajectories, end the
     run first; so its percentage and ETA are the run's, not those of an ``--env-steps`` the cap
-    never lets it reach."""
+    never lets it reach. Its rate (and ETA) is that pace too, capped or not; before the main
+    loop they are '?', and the world model's warm-up updates count up in the postfix."""
 
     pace_window = 20
 
     def __init__(self, agent: MBACAgent, logger, clock: Clock):
         self.agent, self.logger, self.clock = agent, logger, clock
         cfg = agent.cfg
-        self.bar = tqdm(total=cfg.env_steps, initial=agent.env_steps, unit="env step",
-                        desc=f"MBAC {cfg.env} {cfg.method}", disable=not cfg.progress)
+        self.bar = PacedBar(total=cfg.env_steps, initial=agent.env_steps, unit="env step",
+                            desc=f"MBAC {cfg.env} {cfg.method}", disable=not cfg.progress)
         self.paces: collections.deque[tuple[float, int]] = collections.deque(
-            maxlen=self.pace_window + 1)
-        self.pace_from_here()
+            maxlen=self.pace_window + 1)  # (clock, env steps) from pace_from_here() on
         self.next_eval = (agent.env_steps // cfg.eval_every + 1) * cfg.eval_every
         self.postfix: dict[str, str] = {}
         self.saved_at = (agent.updates, agent.env_steps) if agent.counters["episodes"] else None
 
     def pace_from_here(self) -> None:
-        """Measure the pace from now on (the main loop's: warm-up data comes without updates)."""
+        """Measure the pace from now on (the main loop's: warm-up data comes without updates,
+        the world model's warm-up without data)."""
         self.paces.clear()
         self.paces.append((self.clock(), self.agent.env_steps))
 
@@ -139,6 +153,10 @@ class Progress:
                     self.logger.log_scalar(f"train/{k}", v, step=n)
             self.postfix.update(rec=f"{logs['rec']:.3g}",
                                 phase="init" if logs["initial_phase"] else "main")
+            if n <= cfg.warmup_updates:
+                self.postfix["warm-up"] = f"{n}/{cfg.warmup_updates}"
+            else:
+                self.postfix.pop("warm-up", None)
             self._show()
         if n % cfg.checkpoint_every == 0:
             self.checkpoint()
@@ -153,21 +171,24 @@ class Progress:
 
     def collected(self) -> None:
         agent = self.agent
-        self.paces.append((self.clock(), agent.env_steps))
-        self._fit_total()
+        if self.paces:
+            self.paces.append((self.clock(), agent.env_steps))
+            self._fit_total()
         self.bar.update(agent.env_steps - self.bar.n)
         if agent.env_steps >= self.next_eval and agent.updates > 0:
             self.evaluated()
 
     def _fit_total(self) -> None:
-        """The bar's total: the env steps reached when ``--env-steps`` or ``--minutes`` ends the
-        run, whichever comes first at the recent pace."""
+        """The bar's rate, the recent pace, and its total: the env steps reached when
+        ``--env-steps`` or ``--minutes`` ends the run, whichever comes first at that pace."""
         cfg = self.agent.cfg
         (t0, n0), (t1, n1) = self.paces[0], self.paces[-1]
-        if not cfg.minutes or t1 <= t0 or n1 <= n0:
+        if t1 <= t0 or n1 <= n0:
             return
-        left = max(0.0, 60 * cfg.minutes - t1)
-        self.bar.total = min(cfg.env_steps, n1 + int((n1 - n0) / (t1 - t0) * left))
+        self.bar.pace = (n1 - n0) / (t1 - t0)
+        if cfg.minutes:
+            left = max(0.0, 60 * cfg.minutes - t1)
+            self.bar.total = min(cfg.env_steps, n1 + int(self.bar.pace * left))
 
     def evaluated(self) -> None:
         agent = self.agent
@@ -187,7 +208,7 @@ class Progress:
         minutes = self.agent.cfg.minutes
         if minutes:
             self.postfix["time"] = f"{self.clock() / 60:.1f}/{minutes:g} min"
-        self.bar.set_postfix(self.postfix, refresh=False)
+        self.bar.set_postfix(self.postfix)  # redraws: the bar moves between trajectories too
 
     def close(self) -> None:
         if self.out_of_time():  # the minutes are spent: the env steps reached were the budget's
