@@ -226,6 +226,10 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
         "updates"]
     assert after["counters"]["episodes"] > before["counters"]["episodes"]
     assert summary["random_return"] >= 0 and "eval_return" in summary
+    rows = json.loads((out / "eval.json").read_text())  # periodic: 1 episode, the final: 2
+    assert summary["eval_episodes"] == 2 and rows[-1]["episodes"] == 2
+    assert rows[-1]["return_standard"] == summary["eval_return"]
+    assert {r["episodes"] for r in rows[:-1]} == {1}
     from mbac_dssm.data import read_memmap_tree
     replay = read_memmap_tree(out / after["replay"]["folder"], after["replay"]["len"])
     assert len(replay) == after["counters"]["decisions"]

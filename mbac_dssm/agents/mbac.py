@@ -527,7 +527,9 @@ class MBACAgent:
 
     def evaluate(self, episodes: int | None = None) -> dict:
         """Deterministic episodes from DMC's start: the training length and the standard
-        1000-control-step episode (``collect_workers`` of them at once)."""
+        1000-control-step episode (``collect_workers`` of them at once). The row, appended to
+        ``evals``, names its ``episodes``: the final evaluation (``final_episodes``) of a run
+        stopped by its cap and later resumed sits among the periodic ones (``eval_episodes``)."""
         cfg = self.cfg
         episodes = episodes or cfg.eval_episodes
         self._start_workers("eval")
@@ -535,7 +537,7 @@ class MBACAgent:
                                 max_steps=cfg.traj_len)
         standard = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
                                    max_steps=self.eval_len)
-        row = {"env_steps": self.env_steps, "updates": self.updates,
+        row = {"env_steps": self.env_steps, "updates": self.updates, "episodes": episodes,
                "return_train_len": short["mean"], "return_standard": standard["mean"],
                "return_standard_std": standard["std"], "wall_s": self.counters["wall_s"]}
         self.evals.append(row)
@@ -705,7 +707,7 @@ def summary_of(agent: MBACAgent, final: dict, random: dict) -> dict:
     return {
         "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
         "eval_return": final["return_standard"], "eval_return_std": final["return_standard_std"],
-        "eval_return_train_len": final["return_train_len"], "random_return": random["mean"],
+        "eval_episodes": final["episodes"], "eval_return_train_len": final["return_train_len"], "random_return": random["mean"],
         "random_return_std": random["std"], "env_steps": agent.env_steps,
         "decisions": agent.counters["decisions"], "updates": agent.updates,
         "wall_s": round(agent.counters["wall_s"], 1),
