@@ -707,8 +707,9 @@ def summary_of(agent: MBACAgent, final: dict, random: dict) -> dict:
     return {
         "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
         "eval_return": final["return_standard"], "eval_return_std": final["return_standard_std"],
-        "eval_episodes": final["episodes"], "eval_return_train_len": final["return_train_len"], "random_return": random["mean"],
-        "random_return_std": random["std"], "env_steps": agent.env_steps,
+        "eval_episodes": final["episodes"], "eval_return_train_len": final["return_train_len"],
+        "random_return": random["mean"], "random_return_std": random["std"],
+        "env_steps": agent.env_steps,
         "decisions": agent.counters["decisions"], "updates": agent.updates,
         "wall_s": round(agent.counters["wall_s"], 1),
         "initial_phase_ended_at": int(agent.rewo.switched_at),
