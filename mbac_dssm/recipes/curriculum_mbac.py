@@ -63,12 +63,11 @@ class Config:
     state_env_steps: int = 100_000
     """env steps of the state base"""
     state_minutes: float = 27.0
-    """wall-time limit of the state base (0: none; 30 until the eighth session of 2026-12-17:
-    on a slower CPU the pixel stage then ended before its balance, docs/results.md)"""
+    """wall-time limit of the state base (0: none)"""
     pixel_env_steps: int = 100_000
     """env steps of the pixel agent"""
     pixel_minutes: float = 13.0
-    """wall-time limit of the pixel agent (0: none; it balances at 14k-17k pixel env steps)"""
+    """wall-time limit of the pixel agent (0: none; why 27/13 minutes: docs/results.md)"""
     freeze: tuple[str, ...] = ("transition",)
     """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
     thesis' bu, every part of ψ trained under the constraint)"""
