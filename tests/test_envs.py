@@ -1,4 +1,4 @@
-"""The four tasks: TorchRL specs, hidden velocities, seeds, variants, pixels, errors."""
+"""The five tasks: TorchRL specs, hidden velocities, seeds, variants, pixels, errors."""
 import os
 import subprocess
 import sys
@@ -33,9 +33,10 @@ def test_env_passes_torchrl_spec_check_with_float32_obs_action_reward(name):
     env.close()
 
 
-def test_pixels_are_uint8_chw_at_both_sizes():
+@pytest.mark.parametrize("name", ["pendulum-pixels", "cartpole-pixels"])
+def test_pixels_are_uint8_chw_at_both_sizes(name):
     for size in (32, 64):
-        env = make_env("pendulum-pixels", image_size=size, seed=0)
+        env = make_env(name, image_size=size, seed=0)
         td = env.reset()
         assert td["pixels"].shape == (3, size, size) and td["pixels"].dtype == torch.uint8
         assert set(td.keys()) == {"pixels", "physics_state", "done", "terminated", "truncated"}
@@ -72,7 +73,8 @@ def test_physics_state_holds_positions_and_velocities(name):
     env.close()
 
 
-@pytest.mark.parametrize("name", ["pendulum-state", "pendulum-pixels", "cartpole-state"])
+@pytest.mark.parametrize("name", ["pendulum-state", "pendulum-pixels", "cartpole-state",
+                                  "cartpole-pixels"])
 def test_same_seed_gives_same_rollout_and_other_seed_another(name):
     def rollout(seed):
         env = make_env(name, seed=seed, reset_mode=get_task(name).data_reset_mode)
@@ -190,6 +192,91 @@ def test_cartpole_reset_modes_start_upright_or_hanging():
     assert up[2] > 0.99 and down[2] < -0.99  # cos(phi)
 
 
+def _pose_cartpole(env, cart_pos, phi):
+    env.sim.physics.data.qpos[:] = (cart_pos, phi)
+    env.sim.physics.forward()
+    return env.sim.pixels().astype(np.int32)
+
+
+def _pixels_of(env, geom, cart_pos, phi):
+    """How many pixels of the frame at (cart_pos, phi) show ``geom``: those that change when it
+    is hidden (alpha 0)."""
+    model = env.sim.physics.model
+    frame = _pose_cartpole(env, cart_pos, phi)
+    alpha = model.geom_rgba[model.geom(geom).id, 3]
+    model.geom_rgba[model.geom(geom).id, 3] = 0.0
+    hidden = env.sim.pixels().astype(np.int32)
+    model.geom_rgba[model.geom(geom).id, 3] = alpha
+    return int((np.abs(frame - hidden).sum(axis=0) > 60).sum())
+
+
+def test_cartpole_pixels_change_with_the_cart_position_and_with_the_pole_angle():
+    env = make_env("cartpole-pixels", seed=0)
+    env.reset()
+    a, c = _pose_cartpole(env, 0.0, 0.5), _pose_cartpole(env, 0.0, 0.5)
+    moved_cart, turned_pole = _pose_cartpole(env, 1.0, 0.5), _pose_cartpole(env, 0.0, 1.5)
+    assert np.array_equal(a, c)
+    assert (np.abs(a - moved_cart).sum(axis=0) > 60).sum() >= 10
+    assert (np.abs(a - turned_pole).sum(axis=0) > 60).sum() >= 5
+    env.close()
+
+
+@pytest.mark.parametrize("size, min_pole_pixels", [(32, 4), (64, 16)])
+def test_cartpole_pole_and_cart_are_visible_along_the_whole_rail_at_every_angle(
+        size, min_pole_pixels):
+    """At the rail's ends (DMC's slider range, +-1.8 m) and its middle, at 24 angles, the pole
+    covers a few pixels and the cart is in the frame; a horizontal pole pointing off the rail's
+    end is not cut off by the frame's edge."""
+    env = make_env("cartpole-pixels", image_size=size, seed=0)
+    env.reset()
+    for cart_pos in (-1.8, 0.0, 1.8):
+        assert _pixels_of(env, "cart", cart_pos, 0.0) >= 3
+        for phi in np.linspace(-np.pi, np.pi, 24, endpoint=False):
+            assert _pixels_of(env, "pole_1", cart_pos, phi) >= min_pole_pixels, (cart_pos, phi)
+    middle = _pixels_of(env, "pole_1", 0.0, np.pi / 2)
+    assert _pixels_of(env, "pole_1", 1.8, np.pi / 2) >= 0.8 * middle  # points to +x
+    assert _pixels_of(env, "pole_1", -1.8, -np.pi / 2) >= 0.8 * middle
+    env.close()
+
+
+@pytest.mark.parametrize("reset_mode", ["swingup", "random"])
+def test_cartpole_pixels_has_the_physics_of_cartpole_state(reset_mode):
+    """The same seed and actions give the same states and rewards: the thicker pole and cart
+    of the frames are visual only."""
+    rollouts = []
+    for name in ("cartpole-state", "cartpole-pixels"):
+        env = make_env(name, seed=5, reset_mode=reset_mode)
+        rollouts.append(env.rollout(30, policy=UniformRandomPolicy(env.action_spec, seed=5)))
+        env.close()
+    state, pixels = rollouts
+    assert torch.equal(state["next", "physics_state"], pixels["next", "physics_state"])
+    assert torch.equal(state["next", "reward"], pixels["next", "reward"])
+    assert state["next", "physics_state"][:, 0].abs().max() > 0.01  # the cart moved
+
+
+@pytest.mark.parametrize("name", ["cartpole-state", "cartpole-pixels"])
+def test_cartpole_random_reset_spreads_angle_position_and_velocities_within_bounds(name):
+    from mbac_dssm.envs.tasks import CARTPOLE_RAIL, CARTPOLE_RANDOM_START
+
+    spec = get_task(name)
+    assert spec.reset_modes[0] == "swingup" and spec.data_reset_mode == "upright"
+    env = make_env(name, seed=0, reset_mode="random")
+    states = torch.stack([env.reset()["physics_state"] for _ in range(200)]).double()
+    env.close()
+    cart_pos, phi, cart_vel, phi_dot = states.T
+    bounds = {"cart_pos": CARTPOLE_RANDOM_START["cart_pos"],
+              "cart_vel": CARTPOLE_RANDOM_START["cart_vel"],
+              "phi_dot": CARTPOLE_RANDOM_START["phi_dot"], "phi": np.pi}
+    assert bounds["cart_pos"] == pytest.approx(0.8 * CARTPOLE_RAIL)
+    for key, values in {"cart_pos": cart_pos, "phi": phi, "cart_vel": cart_vel,
+                        "phi_dot": phi_dot}.items():
+        bound = bounds[key]
+        assert values.abs().max() <= bound + 1e-5, key
+        # uniform on [-b, b]: std b / sqrt(3) = 0.58 b, both ends reached
+        assert values.std() > 0.45 * bound and values.min() < -0.8 * bound < 0.8 * bound \
+            < values.max(), key
+
+
 def test_pendulum_random_reset_draws_angle_and_velocity():
     env = make_env("pendulum-state", seed=0, reset_mode="random", init_velocity=5.0)
     states = torch.stack([env.reset()["physics_state"] for _ in range(200)])
@@ -207,7 +294,7 @@ def test_bad_names_sizes_and_variants_raise_value_errors_listing_choices():
     with pytest.raises(ValueError, match="allowed:.*mass_scale"):
         make_env("pendulum-state", colour="red")
     with pytest.raises(ValueError, match="upright"):
-        make_env("cartpole-state", reset_mode="random")
+        make_env("cartpole-pixels", reset_mode="balance")
     with pytest.raises(ValueError, match="green"):
         make_env("pendulum-pixels", background="purple")
 

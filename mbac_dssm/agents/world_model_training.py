@@ -28,7 +28,8 @@ from mbac_dssm.objectives.curriculum import (BayesianUpdateLoss, set_phase_lr,
                                              world_model_fisher, world_model_param_groups)
 from mbac_dssm.objectives.elbo import DVBFLoss
 
-EnvName = Literal["pendulum-state", "pendulum-pixels", "pendulum-pixels-heavy", "cartpole-state"]
+EnvName = Literal["pendulum-state", "pendulum-pixels", "pendulum-pixels-heavy", "cartpole-state",
+                  "cartpole-pixels"]
 Method = Literal["scratch", "pt", "bu"]
 
 

@@ -1,4 +1,4 @@
-"""The four partially observed tasks, as TorchRL envs (and Gymnasium envs).
+"""The five partially observed tasks, as TorchRL envs (and Gymnasium envs).
 
 >>> from mbac_dssm.envs import make_env, ENV_NAMES
 >>> env = make_env("pendulum-state", seed=0)
@@ -38,8 +38,8 @@ def make_env(name: str, *, image_size: int = 32, action_repeat: int | None = Non
     """Build one of :data:`ENV_NAMES` as a TorchRL env.
 
     Args:
-        name: ``pendulum-state``, ``pendulum-pixels``, ``pendulum-pixels-heavy`` or
-            ``cartpole-state``.
+        name: ``pendulum-state``, ``pendulum-pixels``, ``pendulum-pixels-heavy``,
+            ``cartpole-state`` or ``cartpole-pixels``.
         image_size: frame side for pixel tasks, 32 or 64.
         action_repeat: control steps per decision (default: the task's, 4). Env steps count
             control steps, so one decision is ``action_repeat`` env steps.
@@ -47,7 +47,9 @@ def make_env(name: str, *, image_size: int = 32, action_repeat: int | None = Non
         seed: seeds the start-state distribution.
         device: where the env writes its tensors.
         **variant: ``reset_mode`` (pendulum: ``"swingup"`` = DMC's start, ``"random"`` = uniform
-            angle and velocity; cart-pole: ``"swingup"``, ``"upright"``), ``mass_scale``,
+            angle and velocity; cart-pole: ``"swingup"``, ``"upright"`` = DMC's balance start,
+            ``"random"`` = uniform angle, cart position and velocities,
+            :data:`~mbac_dssm.envs.tasks.CARTPOLE_RANDOM_START`), ``mass_scale``,
             ``background`` (pendulum: ``"default"``, ``"green"``), ``init_velocity`` (pendulum,
             the bound of the uniform start velocity in rad/s).
 

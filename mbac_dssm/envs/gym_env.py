@@ -1,4 +1,4 @@
-"""The same four tasks as Gymnasium envs, for users of other libraries.
+"""The same five tasks as Gymnasium envs, for users of other libraries.
 
 >>> import gymnasium as gym, mbac_dssm.envs
 >>> env = gym.make("mbac_dssm/PendulumState-v0")
@@ -22,6 +22,7 @@ GYM_IDS: dict[str, str] = {
     "pendulum-pixels": "mbac_dssm/PendulumPixels-v0",
     "pendulum-pixels-heavy": "mbac_dssm/PendulumPixelsHeavy-v0",
     "cartpole-state": "mbac_dssm/CartpoleState-v0",
+    "cartpole-pixels": "mbac_dssm/CartpolePixels-v0",
 }
 
 

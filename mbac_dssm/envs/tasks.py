@@ -1,4 +1,4 @@
-"""The four partially observed DMC tasks: what each observes, how it resets, which variants exist.
+"""The five partially observed DMC tasks: what each observes, how it resets, which variants exist.
 
 A task is a DeepMind Control Suite domain (its MuJoCo model, dynamics and reward) plus our
 choices of what the model may see (thesis §4.1): angles without velocities, or pixels. The
@@ -40,6 +40,8 @@ class TaskSpec:
 _PENDULUM_VARIANTS = {"reset_mode": "swingup", "mass_scale": 1.0, "background": "default",
                       "init_velocity": 6.0}
 _CARTPOLE_VARIANTS = {"reset_mode": "swingup", "mass_scale": 1.0}
+_CARTPOLE_PHYSICS = ("cart_pos", "phi", "cart_vel", "phi_dot")
+_CARTPOLE_RESETS = ("swingup", "upright", "random")
 
 TASKS: dict[str, TaskSpec] = {
     spec.name: spec
@@ -53,8 +55,9 @@ TASKS: dict[str, TaskSpec] = {
                  ("swingup", "random"), "random", 4,
                  {**_PENDULUM_VARIANTS, "mass_scale": 2.0, "background": "green"}),
         TaskSpec("cartpole-state", "cartpole", False, ("cart_pos", "sin_phi", "cos_phi"),
-                 ("cart_pos", "phi", "cart_vel", "phi_dot"), ("swingup", "upright"), "upright",
-                 4, _CARTPOLE_VARIANTS),
+                 _CARTPOLE_PHYSICS, _CARTPOLE_RESETS, "upright", 4, _CARTPOLE_VARIANTS),
+        TaskSpec("cartpole-pixels", "cartpole", True, (), _CARTPOLE_PHYSICS, _CARTPOLE_RESETS,
+                 "upright", 4, _CARTPOLE_VARIANTS),
     )
 }
 ENV_NAMES: tuple[str, ...] = tuple(TASKS)
@@ -62,11 +65,40 @@ IMAGE_SIZES: tuple[int, ...] = (32, 64)
 BACKGROUNDS: tuple[str, ...] = ("default", "green")
 STANDARD_EPISODE_ENV_STEPS = 1000
 """a DMC episode: 20 s of pendulum (dt 0.02), 10 s of cart-pole (dt 0.01)"""
+CARTPOLE_RAIL = 1.8
+"""the cart's range of motion: DMC's ``slider`` joint is limited to [-1.8, 1.8] m (a soft limit:
+a cart driven full force into it overshoots by up to ~0.25 m)"""
+CARTPOLE_RANDOM_START = {"cart_pos": 0.8 * CARTPOLE_RAIL, "cart_vel": 2.0, "phi_dot": 6.0}
+"""bounds of the cart-pole's ``random`` start, each drawn uniformly in [-bound, bound] (the pole
+angle over the whole circle). Cart: 80 % of the rail, and from 2 m/s full braking (10 N on 1.1 kg)
+stops it within ~0.2 m, short of the rail's end. Pole: one that just swings up (the energy of rest
+upright) passes 115 deg from upright at 6.3 rad/s and the bottom at 7.5 rad/s, so 6 rad/s holds
+that orbit over the upper two thirds of the circle and the faster states below follow within a
+fraction of a second; faster starts near the top spin the pole over, which a swing-up agent avoids
+(DMC's reward scales by 0.55 at 5 rad/s). For scale, uniform random actions from the
+swing-up start reach 1.8 m/s and 4.9 rad/s (99 % of the steps) at action repeat 1, 3.0 m/s and
+8.6 rad/s at the default 4 (the cart then beats against the rail's ends)."""
 CAMERAS: dict[str, dict[str, Any]] = {
     "pendulum": {"lookat": (0.0, 0.0, 0.6), "distance": 1.5, "elevation": -25.0},
-    "cartpole": {"lookat": (0.0, 0.0, 1.0), "distance": 4.5, "elevation": -10.0},
+    # MuJoCo's 45 deg field of view at 7.1 m spans +-2.94 m at the rail: the cart's whole range
+    # (+-1.8 m) plus a horizontal pole (1 m, drawn with its 0.14 m caps) at either end.
+    "cartpole": {"lookat": (0.0, 0.0, 1.0), "distance": 7.1, "elevation": -10.0},
 }
-"""the free camera of each domain's frames: the pendulum's swing, the cart-pole's whole rail"""
+"""the free camera of each domain's frames: the pendulum's swing, the cart-pole's whole rail with
+the pole at every angle"""
+VISUAL_GEOM_SIZES: dict[str, dict[str, tuple[float, ...]]] = {
+    # The pendulum's pole 3.5 cm in radius instead of 2 cm, so that it stays at least ~1.5 pixels
+    # wide in a 32x32 frame (without multisampling a thinner one vanishes at some angles).
+    "pendulum": {"pole": (0.035,)},
+    # The cart-pole's frame spans ~0.18 m a pixel at 32x32: DMC's pole (4.5 cm radius) vanishes
+    # at many angles and DMC's cart (0.4 x 0.2 m) is 2 x 1 pixels. A 14 cm pole radius keeps at
+    # least 4 pole pixels in every frame (upright, hanging, diagonal, at the rail's ends); a
+    # 0.6 x 0.3 m cart, at least 3 pixels wide, stands out from the pole (2 wide) at its base.
+    "cartpole": {"pole_1": (0.14,), "cart": (0.3, 0.15, 0.15)},
+}
+"""geoms drawn larger than DMC's in our frames (name -> leading entries of ``geom_size``). Visual
+only: these geoms' mass and inertia were fixed when the model was compiled and both domains
+disable contacts, so the dynamics do not change (``tests/test_envs.py`` compares rollouts)."""
 
 
 def get_task(name: str) -> TaskSpec:
@@ -156,10 +188,19 @@ class Simulator:
         physics, rng = self.physics, self.task.random
         with physics.reset_context():
             self.task.initialize_episode(physics)  # DMC's own start (and its RNG draws)
-            if mode == "random":  # pendulum: uniform angle and velocity
+            if mode == "random" and self.spec.domain == "pendulum":  # uniform angle, velocity
                 vmax = float(self.options["init_velocity"])
                 physics.named.data.qpos["hinge"] = rng.uniform(-np.pi, np.pi)
                 physics.named.data.qvel["hinge"] = rng.uniform(-vmax, vmax)
+            elif mode == "random":  # cart-pole: what a swing-up agent meets (CARTPOLE_RANDOM_START)
+                bound = CARTPOLE_RANDOM_START
+                physics.named.data.qpos["slider"] = rng.uniform(-bound["cart_pos"],
+                                                                bound["cart_pos"])
+                physics.named.data.qpos["hinge_1"] = rng.uniform(-np.pi, np.pi)
+                physics.named.data.qvel["slider"] = rng.uniform(-bound["cart_vel"],
+                                                                bound["cart_vel"])
+                physics.named.data.qvel["hinge_1"] = rng.uniform(-bound["phi_dot"],
+                                                                 bound["phi_dot"])
             elif mode == "upright":  # cart-pole: DMC's balance start, pole near upright
                 physics.named.data.qpos["slider"] = rng.uniform(-0.1, 0.1)
                 physics.named.data.qpos["hinge_1"] = rng.uniform(-0.034, 0.034)
@@ -200,11 +241,8 @@ class Simulator:
 
     def _make_renderer(self) -> FastRenderer:
         model = self.physics.model.ptr
-        if self.spec.domain == "pendulum":
-            # Draw the pole 3.5 cm thick instead of 2 cm so that it stays at least ~1.5 pixels
-            # wide in a 32x32 frame (without multisampling a thinner one vanishes at some
-            # angles). Visual only: the pole geom has no mass and contacts are disabled.
-            model.geom_size[model.geom("pole").id, 0] = 0.035
+        for geom, size in VISUAL_GEOM_SIZES[self.spec.domain].items():
+            model.geom_size[model.geom(geom).id, :len(size)] = size
         return FastRenderer(model, self.image_size, **CAMERAS[self.spec.domain])
 
     def physics_state(self) -> np.ndarray:
