@@ -246,7 +246,7 @@ MBAC_BAD = [
     ("--lr-actor", "inf"), ("--lr-actor", "nan"), ("--lr-model", "nan"), ("--lr-critic", "-1"),
     ("--seq-len", "50"), ("--device", "bogus"), ("--device", "cuda:7"), ("--preset", "bogus"),
     ("--logger", "bogus"), ("--warmup-reset", "bogus"), ("--conv-precision", "bogus"),
-    ("--env", "cartpole-state"), ("--agent-from", "missing.pt"),
+    ("--collect-reset", "upright"), ("--agent-from", "missing.pt"),
     ("--method", "pt"), ("--init-from", "missing.pt")]
 
 

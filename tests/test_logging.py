@@ -32,11 +32,14 @@ def csv_rows(folder: Path) -> dict[str, list[tuple[int, str]]]:
 
 def assert_same_log(got: dict, want: dict) -> None:
     """The same files, each with strictly increasing steps, the same steps and (except wall
-    time) the same values."""
+    time) the same values. The ETA is a clock reading too, logged where its costs are known
+    (a resumed run measures them anew): only its order is compared."""
     assert sorted(got) == sorted(want)
     for name, rows in got.items():
         steps = [s for s, _ in rows]
         assert steps == sorted(set(steps)), f"{name} repeats or reorders steps: {steps}"
+        if name.endswith("eta_s.csv"):
+            continue
         assert steps == [s for s, _ in want[name]], name
         if not name.endswith("wall_s.csv"):
             assert rows == want[name], name

@@ -1,6 +1,7 @@
 """Model-based actor-critic parts: imagination, λ-returns, online filtering, the full loop."""
 import dataclasses
 import json
+import math
 import os
 import signal
 import statistics
@@ -241,25 +242,27 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
     assert {"psi_star", "fisher", "agent", "world_model_config"} <= set(after)
 
 
-@pytest.mark.parametrize("minutes, expected, eta", [(0.5, 300, "00:06"), (60.0, 2000, "02:56"),
+@pytest.mark.parametrize("minutes, expected, eta", [(0.5, 320, "00:08"), (60.0, 2000, "02:56"),
                                                     (0.0, 2000, "02:56")])
 def test_progress_bar_total_is_the_env_steps_the_minutes_let_the_run_reach(tmp_path, minutes,
                                                                           expected, eta):
-    """At a steady 10 env steps per second a 30-second cap ends a 2000-env-step run at 300: the
-    bar says 300, not 2000, and its ETA is the cap's 6 seconds left (at 240 env steps, 24 s);
-    without a binding cap it keeps --env-steps, 176 s away at that pace."""
+    """At a steady 8 s per 80-env-step cycle a 30-second cap ends a 2000-env-step run at 320:
+    at 240 env steps (24 s) one more cycle starts before the cap. The bar says 320, not 2000,
+    and its ETA is that cycle's 8 s; without a binding cap it keeps --env-steps, 176 s away."""
     from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.recipes.logs import make_logger
-    from mbac_dssm.recipes.pixel_pendulum_mbac import Progress
+    from mbac_dssm.recipes.progress import Progress
 
     cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
                       out=str(tmp_path / "run"), seed=0, traj_len=20, seq_len=16, init_steps=60,
-                      device="cpu", env_steps=2000, minutes=minutes, progress=True)
+                      device="cpu", env_steps=2000, minutes=minutes, progress=True,
+                      warmup_updates=0, eval_every=100_000, final_episodes=0)
     agent = MBACAgent(cfg)
+    agent.evals = [{"env_steps": 0}]  # the warm-up's evaluation is done
     progress = Progress(agent, make_logger(cfg, agent.out), clock=lambda: agent.env_steps / 10)
     assert "<?, ?env step/s" in progress.bar.format_meter(**progress.bar.format_dict)
-    progress.pace_from_here()  # the warm-up collection stands in for the main loop's trajectories
+    progress.main_loop()  # the warm-up collection stands in for the main loop's trajectories
     agent.collect_warmup(on_trajectory=progress.collected)
     meter = progress.bar.format_meter(**progress.bar.format_dict)
     progress.close()
@@ -267,6 +270,66 @@ def test_progress_bar_total_is_the_env_steps_the_minutes_let_the_run_reach(tmp_p
     assert agent.env_steps == 60 * cfg.action_repeat < expected
     assert progress.bar.total == expected
     assert f"<{eta}, 10.00env step/s" in meter, meter
+
+
+def test_eta_sums_the_warmup_the_cycles_and_the_evaluations_left_at_their_measured_costs(
+        tmp_path):
+    """Before the main loop has run, a cycle costs its updates at the timed world-model and
+    actor-critic steps plus its trajectory; then the loop's own pace takes over."""
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.recipes.progress import WorkClock
+
+    cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                      out=str(tmp_path / "run"), traj_len=20, collect_every=20, init_steps=40,
+                      warmup_updates=10, env_steps=400, eval_every=160, eval_episodes=2,
+                      final_episodes=3, device="cpu", progress=False)
+    agent = MBACAgent(cfg)
+    now = [0.0]
+    work = WorkClock(agent, clock=lambda: now[0])
+    assert math.isnan(work.seconds_left(400))  # nothing measured yet
+    work.parts = {"world_model": 0.2, "actor_critic": 0.05}
+    work.decision, work.warmup_update = 0.01, 0.3
+    agent.counters["decisions"] = 40  # 160 env steps collected, no update yet
+    standard = agent.eval_len
+    cycles = 3  # 160 -> 400 env steps, 80 a cycle
+    cycle = 20 * (0.2 + 0.05) + 20 * 0.01
+    evals = (400 // 160 - 160 // 160) + 1  # 320, and the warm-up's own
+    expected = (10 * 0.3 + cycles * cycle + evals * 2 * (20 + standard) * 0.01
+                + 3 * (20 + 2 * standard) * 0.01)
+    assert work.seconds_left(400) == pytest.approx(expected)
+    work.cycle_done(), work.cycle_done()  # the loop's own pace: 0 s a cycle here
+    now[0] = 7.0
+    work.cycle_done()
+    assert work.cycle_seconds() == pytest.approx(3.5)
+    agent.close()
+
+
+def test_timing_the_update_parts_leaves_the_run_as_it_was(tmp_path):
+    """Two runs of the same seed, one of them timing its update's parts on copies first, reach
+    the same weights after an update."""
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+
+    def one_update(name, timed):
+        torch.manual_seed(0)
+        cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                          out=str(tmp_path / name), traj_len=20, seq_len=8, batch_size=4,
+                          init_steps=40, device="cpu", progress=False)
+        agent = MBACAgent(cfg)
+        agent.collect_warmup()
+        if timed:
+            seconds = agent.time_update_parts()
+            assert set(seconds) == {"world_model", "actor_critic"}
+            assert min(seconds.values()) > 0
+            assert agent.rewo.initial_phase  # the copy's REWO went to the main phase, not this
+        agent.update(train_agent=True)
+        agent.close()
+        return [p.detach().clone() for p in (*agent.world_model.parameters(),
+                                              *agent.agent.parameters())]
+
+    for p, q in zip(one_update("plain", timed=False), one_update("timed", timed=True)):
+        assert torch.equal(p, q)
 
 
 def _tiny_state_base(tmp_path):
@@ -717,3 +780,55 @@ def test_imagination_starts_draw_the_reward_share_from_rewarded_steps_only():
     unrewarded = batch.clone()
     unrewarded["next", "reward"].zero_()  # nothing rewarded: uniform, without replacement
     assert imagination_starts(unrewarded, 40, 1.0)["z"].unique().numel() == 40
+
+
+def test_stop_return_ends_the_run_only_on_an_evaluation_of_final_episodes_that_reaches_it(
+        tmp_path):
+    """A periodic evaluation above --stop-return is not enough: the run stops only where the
+    last row has --final-episodes episodes and reaches it; without --stop-return only the
+    budget ends it."""
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+
+    cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                      out=str(tmp_path / "run"), traj_len=20, seq_len=16, init_steps=40,
+                      device="cpu", env_steps=400, stop_return=500.0, eval_episodes=3,
+                      final_episodes=10, progress=False)
+    agent = MBACAgent(cfg)
+
+    def row(ret, episodes):
+        return {"env_steps": agent.env_steps, "return_standard": ret, "episodes": episodes}
+
+    assert agent.stop_reason() is None  # no evaluation yet
+    agent.evals = [row(900.0, 3)]
+    assert agent.stop_reason() is None  # three episodes: the check has not run
+    agent.evals.append(row(450.0, 10))
+    assert agent.stop_reason() is None  # the check fell short
+    agent.evals.append(row(520.0, 10))
+    assert agent.stop_reason() == "stop_return"
+    agent.cfg = dataclasses.replace(cfg, stop_return=0.0)
+    assert agent.stop_reason() is None
+    agent.collect_warmup()
+    agent.cfg = dataclasses.replace(cfg, env_steps=agent.env_steps)
+    assert agent.stop_reason() == "env_steps"
+    agent.close()
+
+
+def test_a_binding_minutes_cap_is_said_in_the_summary_and_a_budget_run_says_it_was_not(tmp_path):
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+
+    tiny = dict(env="pendulum-state", preset="cpu", init_steps=40, warmup_updates=2,
+                traj_len=20, collect_every=2, eval_every=10_000, eval_episodes=1,
+                final_episodes=1, batch_size=4, seq_len=8, d_y=4, d_z=3, fisher_batches=1,
+                threads=1, progress=False)
+    capped = mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "capped"),
+                                   env_steps=100_000, minutes=1e-4, **tiny))
+    assert capped["stopped_by"] == "minutes" and capped["minutes_cap_bound"] is True
+    assert capped["env_steps"] < 100_000
+    logged = (tmp_path / "capped" / "logs" / "scalars" / "train" / "minutes_cap_bound.csv")
+    assert logged.read_text().strip().endswith("1.0")
+    budget = mbac.main(with_preset(mbac.Config, mbac_defaults, out=str(tmp_path / "budget"),
+                                   env_steps=240, **tiny))
+    assert budget["stopped_by"] == "env_steps" and budget["minutes_cap_bound"] is False
+    assert budget["env_steps"] == 240

@@ -19,6 +19,7 @@ carry the config, and :meth:`MBACAgent.resume` rebuilds a run from its folder al
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import shutil
@@ -39,7 +40,8 @@ from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_r
 from mbac_dssm.agents.imagined_env import LatentImaginationEnv
 from mbac_dssm.agents.online_filter import acting_env, acting_policy
 from mbac_dssm.agents.presets import resolve_machine
-from mbac_dssm.agents.world_model_training import (WorldModelTrainingConfig,
+from mbac_dssm.agents.world_model_training import (NonFiniteLossError,
+                                                   WorldModelTrainingConfig,
                                                    build_world_model_training,
                                                    transfer_payload_of)
 from mbac_dssm.cli import ConfigError, config_from_dict
@@ -83,10 +85,16 @@ class MBACConfig(WorldModelTrainingConfig):
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
-    """env steps (control steps = decisions x action repeat) to train for"""
-    minutes: float = 20.0
-    """stop collecting after this many minutes, then evaluate and write the summary (0: no
-    limit)"""
+    """env steps (control steps = decisions x action repeat) to train for: the run's budget"""
+    stop_return: float = 0.0
+    """end the run before its budget once it has learnt the task: when a periodic evaluation's
+    mean return on the standard episode reaches this, a --final-episodes evaluation checks it,
+    and the run stops if that one reaches it too (0: never); the final evaluation follows as
+    usual, on fresh episodes"""
+    minutes: float = 0.0
+    """a safety cap on wall-clock minutes (0: none): collection stops once they are spent.
+    Where it binds, the run's result depends on the machine's speed, and the bar, the log and
+    summary.json (minutes_cap_bound) say so"""
     action_repeat: int = 4
     """control steps per decision"""
     traj_len: int = 100
@@ -100,13 +108,15 @@ class MBACConfig(WorldModelTrainingConfig):
     traj_len; evaluation plays that many episodes at once too (1: one env, as before)"""
     init_steps: int = 10_000
     """decisions of uniform-random warm-up data (Table B.3: 4000; §5.2: 50 x 200)"""
-    warmup_reset: Literal["random", "swingup"] = "random"
-    """start state of the warm-up trajectories: random (uniform angle and velocity, the data
-    collection of §4.1.2) or swingup (DMC's start); the agent always acts from DMC's start"""
-    collect_reset: Literal["swingup", "random"] = "swingup"
+    warmup_reset: Literal["random", "swingup", "upright"] = "random"
+    """start state of the warm-up trajectories: random (a state drawn over what the task's
+    swing-up passes through, e.g. uniform angle and velocity: the data collection of §4.1.2) or
+    swingup (DMC's start), or upright (the cart-pole's balance start); the agent always acts from
+    DMC's start"""
+    collect_reset: Literal["swingup", "random", "upright"] = "swingup"
     """start state of the agent's training trajectories: swingup (DMC's start, as published
-    agents train) or random (uniform angle and velocity, as the warm-up data: the agent also
-    starts near the top and with speed); evaluation always starts from DMC's start"""
+    agents train) or random (as the warm-up data: the agent also starts near the top and with
+    speed); evaluation always starts from DMC's start"""
     warmup_updates: int = 1500
     """world-model-only updates before the actor-critic starts (Table B.3: 40000)"""
     buffer_size: int = 150_000
@@ -198,7 +208,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "collect_reset", "actor_objective",
                                                "actor_loc_bound", "expl_epsilon", "reward_from",
                                                "freeze_reward", "imagine_reward_share",
-                                               "imagine_transition", "imagine_noise")
+                                               "imagine_transition", "imagine_noise",
+                                               "stop_return")
 
     def __post_init__(self):
         if self.out is None:
@@ -208,9 +219,9 @@ class MBACConfig(WorldModelTrainingConfig):
 
     def ranges(self) -> dict[str, tuple[str, ...]]:
         r = super().ranges()
-        return dict(non_negative=(*r["non_negative"], "minutes", "ac_grad_clip", "entropy_coef",
-                                  "expl_noise", "warmup_updates", "imagine_starts",
-                                  "actor_loc_bound", "imagine_noise"),
+        return dict(non_negative=(*r["non_negative"], "minutes", "stop_return", "ac_grad_clip",
+                                  "entropy_coef", "expl_noise", "warmup_updates",
+                                  "imagine_starts", "actor_loc_bound", "imagine_noise"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "expl_epsilon", "imagine_reward_share"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
@@ -224,8 +235,11 @@ class MBACConfig(WorldModelTrainingConfig):
             ConfigError: naming the flag, e.g. ``--collect-every must be at least 1, got 0``.
         """
         super().validate()
-        if not self.env.startswith("pendulum"):
-            raise ConfigError(f"--env must be a pendulum task, got {self.env!r}")
+        modes = get_task(self.env).reset_modes
+        for flag, mode in (("--warmup-reset", self.warmup_reset),
+                           ("--collect-reset", self.collect_reset)):
+            if mode not in modes:
+                raise ConfigError(f"{flag} {mode}: {self.env} starts in {' or '.join(modes)}")
         if self.seq_len > self.traj_len:
             raise ConfigError(f"--seq-len {self.seq_len} is longer than a trajectory (--traj-len "
                               f"{self.traj_len}): no window would fit inside one")
@@ -525,6 +539,58 @@ class MBACAgent:
         self.counters["updates"] += 1
         return logs
 
+    def time_update_parts(self) -> dict[str, float]:
+        """Seconds of one world-model step in REWO's main phase (``world_model``) and of one
+        actor-critic step (``actor_critic``) on this machine, each the second of two steps of a
+        copy of its trainer (learning rates 0) on a replayed batch: the run's weights,
+        optimisers, REWO state and random generators stay as they were. A progress bar's ETA
+        needs them before the main loop has timed any; empty where a copy's step fails (the
+        run's own step then tells why)."""
+        device = torch.device(self.cfg.device)
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            model, ac = copy.deepcopy(self.model_trainer), copy.deepcopy(self.ac_trainer)
+            model.loss.rewo._initial_phase.fill_(False)
+            for opt in (model.optimizer, ac.actor_opt, ac.critic_opt):
+                for group in opt.param_groups:
+                    group["lr"] = 0.0
+            seconds = {}
+            try:
+                for _ in range(2):
+                    batch = self.loader.sample()
+                    start = time.perf_counter()
+                    model.step(batch)
+                    middle = time.perf_counter()
+                    ac.step(self.imagination_starts(batch))
+                    seconds = {"world_model": middle - start,
+                               "actor_critic": time.perf_counter() - middle}
+            except (NonFiniteLossError, RuntimeError):
+                return {}
+        return seconds
+
+    def evaluate_periodic(self) -> list[dict]:
+        """The periodic evaluation (``eval_episodes``) and, where it reaches ``stop_return``, a
+        ``final_episodes`` one on fresh episodes that checks it: their rows."""
+        cfg = self.cfg
+        rows = [self.evaluate()]
+        if (cfg.stop_return and rows[0]["return_standard"] >= cfg.stop_return
+                and rows[0]["episodes"] < cfg.final_episodes):
+            rows.append(self.evaluate(cfg.final_episodes))
+        return rows
+
+    def learnt(self) -> bool:
+        """Whether the run has learnt its task: the last evaluation, of at least
+        ``final_episodes`` episodes, reached ``stop_return`` (never when that is 0)."""
+        cfg, last = self.cfg, self.evals[-1] if self.evals else None
+        return bool(cfg.stop_return and last and last["episodes"] >= cfg.final_episodes
+                    and last["return_standard"] >= cfg.stop_return)
+
+    def stop_reason(self) -> str | None:
+        """Why the main loop ends here: ``env_steps`` (the budget is collected), ``stop_return``
+        (:meth:`learnt`), or None (it goes on). The recipe adds ``minutes`` for its cap."""
+        if self.env_steps >= self.cfg.env_steps:
+            return "env_steps"
+        return "stop_return" if self.learnt() else None
+
     def evaluate(self, episodes: int | None = None) -> dict:
         """Deterministic episodes from DMC's start: the training length and the standard
         1000-control-step episode (``collect_workers`` of them at once). The row, appended to
@@ -701,8 +767,10 @@ class Clock:
         return time.perf_counter() - self.start
 
 
-def summary_of(agent: MBACAgent, final: dict, random: dict) -> dict:
-    """The run's ``summary.json``: the final return beside the random policy's."""
+def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> dict:
+    """The run's ``summary.json``: the final return beside the random policy's, and what ended
+    the run (``stopped_by``: ``env_steps``, ``stop_return`` or ``minutes``; with the last the
+    result depends on the machine's speed: ``minutes_cap_bound``)."""
     cfg = agent.cfg
     return {
         "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
@@ -712,6 +780,7 @@ def summary_of(agent: MBACAgent, final: dict, random: dict) -> dict:
         "env_steps": agent.env_steps,
         "decisions": agent.counters["decisions"], "updates": agent.updates,
         "wall_s": round(agent.counters["wall_s"], 1),
+        "stopped_by": stopped_by, "minutes_cap_bound": stopped_by == "minutes",
         "initial_phase_ended_at": int(agent.rewo.switched_at),
         "init_from": cfg.init_from, "agent_from": cfg.agent_from,
         "reward_from": cfg.reward_from or (cfg.agent_from if cfg.agent_from_reward else None),

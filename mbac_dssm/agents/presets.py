@@ -57,6 +57,12 @@ SEQUENCE_MODEL_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "cpu"): dict(_PIXELS, **_CPU_WM_WIDTHS, zeta_rec=10.0, batch_size=16,
                                      seq_len=32, episodes=400, steps=100,
                                      conv_channels=(16, 32, 64)),
+    # the pixel pendulum's settings (no thesis table for cart-pole pixels; not yet tuned)
+    ("cartpole-pixels", "full"): dict(_PIXELS, zeta_rec=3.0, batch_size=128, seq_len=40,
+                                      episodes=1000, steps=100, conv_channels=(32, 64, 128)),
+    ("cartpole-pixels", "cpu"): dict(_PIXELS, **_CPU_WM_WIDTHS, zeta_rec=10.0, batch_size=16,
+                                     seq_len=32, episodes=400, steps=100,
+                                     conv_channels=(16, 32, 64)),
 }
 SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "full")] = SEQUENCE_MODEL_PRESETS[
     ("pendulum-pixels", "full")]
@@ -71,7 +77,7 @@ SEQUENCE_MODEL_PRESETS[("pendulum-pixels-heavy", "cpu")] = SEQUENCE_MODEL_PRESET
 # transfers to the pixel agents (the main job's curriculum).
 _MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, seq_len=32,
                   traj_len=200, collect_every=200, init_steps=10_000, warmup_updates=40_000,
-                  env_steps=500_000, eval_every=20_000, imagine_starts=0, minutes=0.0)
+                  env_steps=500_000, eval_every=20_000, imagine_starts=0)
 # The cpu presets (docs/method.md, "cpu presets", with the measurements behind each change):
 # CPU-sized widths (128 where the thesis has 256, 256 for the 512-wide state encoder / decoder;
 # the same ψ widths on state and pixels so that ψ transfers), 100-decision trajectories with one
@@ -89,20 +95,30 @@ MBAC_PRESETS: dict[tuple[str, str], dict] = {
     ("pendulum-pixels", "full"): _MBAC_FULL,
     ("pendulum-pixels", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, conv_channels=(16, 32, 64),
                                      batch_size=16,
-                                     warmup_updates=1500, env_steps=100_000, eval_every=8000,
-                                     minutes=20.0),
+                                     warmup_updates=1500, env_steps=100_000, eval_every=8000),
     ("pendulum-state", "full"): dict(d_y=32, d_z=8, batch_size=128, seq_len=32, traj_len=200,
                                      collect_every=200, init_steps=10_000, warmup_updates=10_000,
-                                     env_steps=100_000, eval_every=10_000, imagine_starts=0,
-                                     minutes=0.0),
+                                     env_steps=100_000, eval_every=10_000, imagine_starts=0),
     # σ_x = 0.05 (a filter precise to ~1° at the top; ζ_rec keeps the initial phase's switch at
     # the same error) and the agent's learning flags
     ("pendulum-state", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, batch_size=64, warmup_updates=1000,
-                                    env_steps=100_000, eval_every=10_000, minutes=40.0,
+                                    env_steps=100_000, eval_every=10_000,
                                     obs_scale=0.05, zeta_rec=-3.08),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]
+# The cart-pole: the pendulum's loop and agent (no thesis table), at the action repeat of the
+# published 100k-env-step tables (8: one decision every 0.08 s, as the pendulum's 4), with 1,250
+# random warm-up decisions (10k env steps, as the pendulum's 2,500 at 4). State: σ_x 0.05 as the
+# pendulum's, ζ_rec at the same error per entry over three entries (SSE / σ_x² ≤ 3.2).
+_CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250)
+MBAC_PRESETS[("cartpole-state", "full")] = dict(MBAC_PRESETS[("pendulum-state", "full")],
+                                                action_repeat=8)
+MBAC_PRESETS[("cartpole-state", "cpu")] = dict(MBAC_PRESETS[("pendulum-state", "cpu")],
+                                               **_CARTPOLE_LOOP, zeta_rec=-4.62)
+MBAC_PRESETS[("cartpole-pixels", "full")] = dict(_MBAC_FULL, action_repeat=8)
+MBAC_PRESETS[("cartpole-pixels", "cpu")] = dict(MBAC_PRESETS[("pendulum-pixels", "cpu")],
+                                                **_CARTPOLE_LOOP)
 
 
 def default_device() -> str:

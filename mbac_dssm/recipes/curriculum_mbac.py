@@ -18,9 +18,8 @@ Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/sta
 ``summary.json``) is reused and a killed one resumed when the command is repeated::
 
     python recipes/curriculum_mbac.py --out runs/curriculum
-    python recipes/curriculum_mbac.py --out runs/curriculum --state-minutes 40 --pixel-minutes 20
-    python recipes/curriculum_mbac.py --out runs/curriculum --pixel-minutes 60 \
-        --pixel-args "--collect-every 60"   # 100k pixel env steps in an hour on one core
+    python recipes/curriculum_mbac.py --out runs/curriculum --pixel-env-steps 100000
+    python recipes/curriculum_mbac.py --out runs/curriculum --state-stop-return 0  # whole budget
 
 ``--stage-args`` go to both stages, ``--pixel-args`` to the pixel stage alone (after
 ``--stage-args``); neither may name what the curriculum sets itself (``--env``, ``--seed``,
@@ -61,13 +60,17 @@ class Config:
     on the same latent space: ψ is shared and held near ψ*); off: only ψ transfers (the thesis'
     MBAC-DVBF-BU)"""
     state_env_steps: int = 100_000
-    """env steps of the state base"""
-    state_minutes: float = 27.0
-    """wall-time limit of the state base (0: none)"""
+    """env-step budget of the state base"""
+    state_stop_return: float = 750.0
+    """the state base ends before its budget once it has learnt the swing-up: an evaluation
+    (and its 10-episode check) reaching this return (--stop-return; 0: the whole budget)"""
+    state_minutes: float = 0.0
+    """safety cap on the state base's wall-clock minutes (0: none; where it binds the result
+    depends on the machine, and both summaries say so: minutes_cap_bound)"""
     pixel_env_steps: int = 100_000
-    """env steps of the pixel agent"""
-    pixel_minutes: float = 13.0
-    """wall-time limit of the pixel agent (0: none; why 27/13 minutes: docs/results.md)"""
+    """env-step budget of the pixel agent"""
+    pixel_minutes: float = 0.0
+    """safety cap on the pixel agent's wall-clock minutes (0: none)"""
     freeze: tuple[str, ...] = ("transition",)
     """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
     thesis' bu, every part of ψ trained under the constraint)"""
@@ -99,7 +102,7 @@ def stage(folder: Path, **values) -> dict:
 
 
 OWN_FIELDS = ("env", "method", "init_from", "agent_from", "agent_from_reward", "env_steps",
-              "minutes", "out", "seed", "preset", "threads", "progress")
+              "stop_return", "minutes", "out", "seed", "preset", "threads", "progress")
 """MBAC fields the curriculum sets itself (its own flags name them)"""
 
 
@@ -121,7 +124,8 @@ def main(cfg: Config) -> dict:
     name = common.pop("run_name", None) or out.name  # the stages log as <name>-state, -pixels
     # 1. the base task: raw-state pendulum
     state = stage(out / "state", env="pendulum-state", env_steps=cfg.state_env_steps,
-                  minutes=cfg.state_minutes, run_name=f"{name}-state", **common)
+                  stop_return=cfg.state_stop_return, minutes=cfg.state_minutes,
+                  run_name=f"{name}-state", **common)
     base = str(out / "state" / "checkpoint.pt")
     # 2. the target task: pixel pendulum, ψ (and the constraint) from the base
     if cfg.agent_from_base and "actor_loc_bound" not in common:  # the loaded actor's own form
@@ -142,6 +146,9 @@ def main(cfg: Config) -> dict:
         "method": cfg.method, "seed": cfg.seed, "pixel_env_steps": pixels["env_steps"],
         "state_env_steps": state["env_steps"],
         "wall_s": round(state["wall_s"] + pixels["wall_s"], 1),
+        # True where a --minutes cap ended a stage: the figures then depend on the machine
+        "minutes_cap_bound": bool(state.get("minutes_cap_bound") or
+                                  pixels.get("minutes_cap_bound")),
         # does the pixel agent's z mean the state agent's z? (the carried-over agent needs it)
         "latent_alignment": transfer_alignment(out / "pixels" / "checkpoint.pt", base),
         "state": state, "pixels": pixels,
@@ -154,7 +161,8 @@ def cli(argv=None) -> dict:
     """Parse, check both stages' values before either runs (one ``error:`` line), run."""
     with error_boundary(*RUN_ERRORS):
         cfg = parse_config(Config, argv, description=__doc__)
-        check_fields(cfg, non_negative=("seed", "state_minutes", "pixel_minutes"))
+        check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
+                                        "pixel_minutes"))
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))

@@ -18,14 +18,11 @@ beside the model's reconstruction).
 """
 from __future__ import annotations
 
-import collections
 import dataclasses
 import json
-import math
 
 import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend before anything loads it
 import torch
-from tqdm.auto import tqdm
 
 from mbac_dssm.agents.checkpoint import claim_run_folder
 from mbac_dssm.agents.mbac import Clock, MBACAgent, MBACConfig, summary_of
@@ -34,6 +31,7 @@ from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.rollouts import rollout_frames, write_gif
 from mbac_dssm.recipes.command import ResumeRun, run_command
 from mbac_dssm.recipes.logs import log_video, logger_state, make_logger
+from mbac_dssm.recipes.progress import Progress
 
 
 Config = MBACConfig
@@ -71,8 +69,9 @@ def main(cfg: MBACConfig | Resume) -> dict:
     progress = Progress(agent, logger, clock)
 
     # Warm-up data: uniformly random trajectories (Table B.3: 4000 decisions), kept at once.
-    agent.collect_warmup(on_trajectory=progress.collected)
+    agent.collect_warmup(on_trajectory=lambda: progress.collected(main_loop=False))
     progress.checkpoint()
+    progress.time_parts()  # what an update costs here: the ETA before the main loop runs
     # Warm-up phase of the world model (no policy learning yet).
     while agent.updates < cfg.warmup_updates:
         progress.updated(agent.update(train_agent=False))
@@ -81,150 +80,28 @@ def main(cfg: MBACConfig | Resume) -> dict:
 
     collector = agent.collector()
     trajectories = iter(collector)
-    progress.pace_from_here()
-    while agent.env_steps < cfg.env_steps and not progress.out_of_time():  # line 12
+    progress.main_loop()
+    while not (stopped_by := agent.stop_reason() or progress.out_of_time()):  # line 12
         while agent.cycle_updates < agent.updates_per_cycle:  # lines 6-11: model, policy, critic
             progress.updated(agent.update(train_agent=True))
         agent.add_trajectories(next(trajectories))  # lines 4-5: act (one env per worker), store
         progress.collected()
     collector.shutdown(close_env=False)  # the agent's envs: the final evaluation uses them
-    progress.close()
-    summary = finish(agent, logger, clock)
+    progress.close(stopped_by)
+    summary = finish(agent, logger, clock, stopped_by)
     agent.close()  # the worker processes of --collect-workers end here
     logger.shutdown()
     return summary
 
 
-class PacedBar(tqdm):
-    """A bar whose rate, and so its ETA, is ``pace`` (env steps per second of the run's clock),
-    not tqdm's smoothed rate of its own refreshes: with a binding ``--minutes`` cap the ETA is
-    the cap's minutes left. ``0`` (until the main loop's first trajectory) shows both as '?':
-    the warm-up's pace says nothing of the main loop's."""
-
-    pace = 0.0
-
-    @property
-    def format_dict(self):
-        return {**super().format_dict, "rate": self.pace}
-
-
-class Progress:
-    """The run's bar (real budget: env steps, and minutes when capped), logged rows every
-    ``log_every`` updates, evaluations every ``eval_every`` env steps, checkpoints (with the
-    logger's state) every ``checkpoint_every`` updates.
-
-    With ``--minutes`` the bar's total is the env steps the run will reach: ``--env-steps``, or
-    fewer where the minutes left, at the pace of the last ``pace_window`` trajectories, end the
-    run first; so its percentage and ETA are the run's, not those of an ``--env-steps`` the cap
-    never lets it reach. Its rate (and ETA) is that pace too, capped or not; before the main
-    loop they are '?', and the world model's warm-up updates count up in the postfix."""
-
-    pace_window = 20
-
-    def __init__(self, agent: MBACAgent, logger, clock: Clock):
-        self.agent, self.logger, self.clock = agent, logger, clock
-        cfg = agent.cfg
-        self.bar = PacedBar(total=cfg.env_steps, initial=agent.env_steps, unit="env step",
-                            desc=f"MBAC {cfg.env} {cfg.method}", disable=not cfg.progress)
-        self.paces: collections.deque[tuple[float, int]] = collections.deque(
-            maxlen=self.pace_window + 1)  # (clock, env steps) from pace_from_here() on
-        self.next_eval = (agent.env_steps // cfg.eval_every + 1) * cfg.eval_every
-        self.postfix: dict[str, str] = {}
-        self.saved_at = (agent.updates, agent.env_steps) if agent.counters["episodes"] else None
-
-    def pace_from_here(self) -> None:
-        """Measure the pace from now on (the main loop's: warm-up data comes without updates,
-        the world model's warm-up without data)."""
-        self.paces.clear()
-        self.paces.append((self.clock(), self.agent.env_steps))
-
-    def out_of_time(self) -> bool:
-        minutes = self.agent.cfg.minutes
-        return bool(minutes) and self.clock() > 60 * minutes
-
-    def updated(self, logs: dict) -> None:
-        agent, cfg = self.agent, self.agent.cfg
-        n = agent.updates
-        if n % cfg.log_every == 0 or n == 1:
-            row = {"update": n, "env_steps": agent.env_steps, "wall_s": self.clock(), **logs}
-            agent.history.append(row)
-            for k, v in row.items():
-                if isinstance(v, (int, float)) and math.isfinite(v):
-                    self.logger.log_scalar(f"train/{k}", v, step=n)
-            self.postfix.update(rec=f"{logs['rec']:.3g}",
-                                phase="init" if logs["initial_phase"] else "main")
-            if n <= cfg.warmup_updates:
-                self.postfix["warm-up"] = f"{n}/{cfg.warmup_updates}"
-            else:
-                self.postfix.pop("warm-up", None)
-            self._show()
-        if n % cfg.checkpoint_every == 0:
-            self.checkpoint()
-
-    def checkpoint(self) -> None:
-        """Save the run unless the last checkpoint already holds this state."""
-        agent = self.agent
-        if self.saved_at != (agent.updates, agent.env_steps):
-            agent.counters["wall_s"] = self.clock()
-            agent.save({"logger": logger_state(self.logger)})
-            self.saved_at = (agent.updates, agent.env_steps)
-
-    def collected(self) -> None:
-        agent = self.agent
-        if self.paces:
-            self.paces.append((self.clock(), agent.env_steps))
-            self._fit_total()
-        self.bar.update(agent.env_steps - self.bar.n)
-        if agent.env_steps >= self.next_eval and agent.updates > 0:
-            self.evaluated()
-
-    def _fit_total(self) -> None:
-        """The bar's rate, the recent pace, and its total: the env steps reached when
-        ``--env-steps`` or ``--minutes`` ends the run, whichever comes first at that pace."""
-        cfg = self.agent.cfg
-        (t0, n0), (t1, n1) = self.paces[0], self.paces[-1]
-        if t1 <= t0 or n1 <= n0:
-            return
-        self.bar.pace = (n1 - n0) / (t1 - t0)
-        if cfg.minutes:
-            left = max(0.0, 60 * cfg.minutes - t1)
-            self.bar.total = min(cfg.env_steps, n1 + int(self.bar.pace * left))
-
-    def evaluated(self) -> None:
-        agent = self.agent
-        agent.counters["wall_s"] = self.clock()
-        row = agent.evaluate()
-        every = agent.cfg.eval_every
-        self.next_eval = (agent.env_steps // every + 1) * every
-        for k, v in row.items():
-            self.logger.log_scalar(f"eval/{k}", v, step=row["env_steps"])
-        self.postfix["ret"] = f"{row['return_standard']:.0f}"
-        self._show()
-        tqdm.write(f"[eval] env steps {row['env_steps']}: return {row['return_standard']:.1f} "
-                   f"(standard {agent.eval_len}-decision episode), "
-                   f"{row['return_train_len']:.1f} (training length)")
-
-    def _show(self) -> None:
-        minutes = self.agent.cfg.minutes
-        if minutes:
-            self.postfix["time"] = f"{self.clock() / 60:.1f}/{minutes:g} min"
-        self.bar.set_postfix(self.postfix)  # redraws: the bar moves between trajectories too
-
-    def close(self) -> None:
-        if self.out_of_time():  # the minutes are spent: the env steps reached were the budget's
-            self.bar.total = self.bar.n
-            self.bar.refresh()
-        self.bar.close()
-
-
-def finish(agent: MBACAgent, logger, clock: Clock) -> dict:
+def finish(agent: MBACAgent, logger, clock: Clock, stopped_by: str) -> dict:
     """Final evaluation against a random policy, ψ* and F for later transfer, pictures."""
     cfg = agent.cfg
     agent.counters["wall_s"] = clock()
     final = agent.evaluate(cfg.final_episodes)
     random = agent.evaluate_random(cfg.final_episodes)
     agent.save({**agent.transfer_payload(), "logger": logger_state(logger)})
-    summary = summary_of(agent, final, random)
+    summary = summary_of(agent, final, random, stopped_by)
     (agent.out / "summary.json").write_text(json.dumps(summary, indent=2))
     (agent.out / "eval.json").write_text(json.dumps(agent.evals, indent=2))
     plot_curves(agent.evals, ["return_standard", "return_train_len"], agent.out / "rewards.png",
