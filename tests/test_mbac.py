@@ -705,6 +705,26 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert (tmp_path / "cur" / "state" / "summary.json").stat().st_mtime == before
 
 
+def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    tiny = ("--init-steps 20 --warmup-updates 2 --traj-len 10 --collect-every 2 --eval-every "
+            "10000 --eval-episodes 1 --final-episodes 1 --batch-size 4 --seq-len 8 --d-y 4 "
+            "--d-z 3 --conv-channels 8 8 8 --fisher-batches 1")
+    cfg = curriculum.Config(out=str(tmp_path / "cp"), system="cartpole", state_env_steps=240,
+                            pixel_env_steps=240, stage_args=tiny, threads=1, progress=False,
+                            preset="cpu")
+    summary = curriculum.main(cfg)
+    state = json.loads((tmp_path / "cp" / "state" / "config.json").read_text())
+    pixels = json.loads((tmp_path / "cp" / "pixels" / "config.json").read_text())
+    assert (state["env"], pixels["env"]) == ("cartpole-state", "cartpole-pixels")
+    assert state["action_repeat"] == pixels["action_repeat"] == 8  # the cart-pole presets'
+    assert summary["system"] == "cartpole" and summary["minutes_cap_bound"] is False
+    assert summary["state"]["stopped_by"] == "env_steps" == summary["pixels"]["stopped_by"]
+    alignment = summary["latent_alignment"]  # the pixel z against the cart-pole state z
+    assert alignment["linear_r2"] <= 1.0 and 0.0 <= alignment["angle_err"] <= 180.0
+
+
 @pytest.mark.parametrize("flag, value", [("--stage-args", "--seed 3"),
                                          ("--stage-args", "--env pendulum-pixels"),
                                          ("--pixel-args", "--minutes 5"),

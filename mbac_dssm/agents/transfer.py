@@ -9,7 +9,7 @@ from typing import Any, Mapping
 import torch
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
-from mbac_dssm.envs import make_env
+from mbac_dssm.envs import get_task, make_env
 from mbac_dssm.evaluation.metrics import latent_alignment
 from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
 
@@ -108,13 +108,14 @@ def with_action_gain(world_model: MultiLevelDVBF, gain: torch.Tensor) -> MultiLe
 
 def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *,
                        episodes: int = 8, steps: int = 100, seed: int = 1) -> dict[str, float]:
-    """:func:`~mbac_dssm.evaluation.metrics.latent_alignment` of a pendulum run's world model
+    """:func:`~mbac_dssm.evaluation.metrics.latent_alignment` of a run's world model
     against its base's (the run's ``init_from`` unless ``base`` is given), on ``episodes``
     random-action episodes of ``steps`` decisions from random states in the run's env. A pixel
     base is followed to the state model it came from (the heavy pendulum from the curriculum's
-    pixel stage: that stage's z is its state base's), which reads the true cos θ, sin θ; where
-    the run learnt (or was given) an action gain, the base filters with the same gain, so that
-    its z follows the target's body (without it the light base runs light dynamics on heavy data).
+    pixel stage: that stage's z is its state base's), which reads the true state observation;
+    where the run learnt (or was given) an action gain, the base filters with the same gain, so
+    that its z follows the target's body (without it the light base runs light dynamics on heavy
+    data).
 
     Raises:
         ValueError: the run names no base and none is given.
@@ -129,7 +130,7 @@ def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *
         parent = base_ckpt.get("config", {}).get("init_from")
         if not parent:
             raise ValueError(f"{base} is a pixel model with no state base (--init-from) of its "
-                             f"own: pass a pendulum-state checkpoint as the base")
+                             f"own: pass a state-task checkpoint as the base")
         base, (base_model, base_ckpt) = parent, world_model_of(parent)
     gain = model.action_gain()
     if gain is not None and base_model.action_gain() is None:
@@ -143,4 +144,5 @@ def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *
     finally:
         env.close()
     obs_key = "pixels" if "pixels" in played.keys() else "observation"
-    return latent_alignment(model, base_model, played, obs_key)
+    return latent_alignment(model, base_model, played, obs_key,
+                            domain=get_task(cfg["env"]).domain)

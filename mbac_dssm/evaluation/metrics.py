@@ -216,32 +216,52 @@ def pendulum_action_effect(decisions: int = 3, action_repeat: int = 4) -> float:
 
 
 @torch.no_grad()
-def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
-                     episodes: TensorDictBase, obs_key: str, *, skip: int | None = None
-                     ) -> dict[str, float]:
-    """Does a transferred pendulum model's latent space mean what the base model's does?
+def state_observation(physics_state: torch.Tensor, domain: str) -> torch.Tensor:
+    """The state task's observation of a ``physics_state`` (what the state env shows its model):
+    pendulum ``[cos θ, sin θ]`` from ``[θ, θ̇]``, cart-pole ``[x, sin φ, cos φ]`` from ``[x, φ,
+    ẋ, φ̇]`` (:meth:`mbac_dssm.envs.tasks.Simulator.observation`)."""
+    s = physics_state.float()
+    if domain == "pendulum":
+        return torch.stack([s[..., 0].cos(), s[..., 0].sin()], dim=-1)
+    return torch.stack([s[..., 0], s[..., 1].sin(), s[..., 1].cos()], dim=-1)
 
-    The target model (e.g. pixels) filters ``episodes[obs_key]``; the base model (pendulum-state)
-    filters the same episodes' true (cos θ, sin θ), read from ``"physics_state"``. An actor,
-    critic and reward model learnt on the base's z act correctly on the target's z only where the
-    two agree. Returns, over all steps after the filters' first ``skip`` (default k):
+
+def observed_angle(obs: torch.Tensor, domain: str) -> torch.Tensor:
+    """The pole's angle read from a state observation (:func:`state_observation`'s layout)."""
+    if domain == "pendulum":
+        return _angle(obs)
+    return torch.atan2(obs[..., 1], obs[..., 2])
+
+
+def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
+                     episodes: TensorDictBase, obs_key: str, *, skip: int | None = None,
+                     domain: str = "pendulum") -> dict[str, float]:
+    """Does a transferred model's latent space mean what its state base's does?
+
+    The target model (e.g. pixels) filters ``episodes[obs_key]``; the base model (the domain's
+    state task) filters the same episodes' true state observations, built from
+    ``"physics_state"`` (:func:`state_observation`). An actor, critic and reward model learnt on
+    the base's z act correctly on the target's z only where the two agree. Returns, over all
+    steps after the filters' first ``skip`` (default k):
 
     * ``identity_r2``: 1 − Σ‖z − z_base‖² / Σ‖z_base − mean‖², how well z equals z_base as is
       (1: the same coordinates; ≤ 0: no better than the mean);
     * ``linear_r2``: the R² of the best affine map z → z_base (fitted and scored on the same
       steps): the base's information in z, whatever its coordinates;
-    * ``angle_err``: the mean |angle| error in degrees of the base's decoder reading z, and
+    * ``angle_err``: the mean |pole angle| error in degrees of the base's decoder reading z, and
       ``base_angle_err`` the same for z_base (the floor);
     * ``y_saturation``: the share of the target's y means at the y-encoder's Tanh bounds
       (|y| > 0.99): near 1, every frame gives the same y and nothing reaches the latent space
       (the failure of a frame encoder whose Tanh saturated early in training).
 
     Args:
-        episodes: ``[N, L]`` with ``obs_key``, ``"action"`` and ``"physics_state"`` (θ first).
+        episodes: ``[N, L]`` with ``obs_key``, ``"action"`` and ``"physics_state"``.
+        domain: ``pendulum`` or ``cartpole``.
     """
     skip = world_model.config.k_init if skip is None else skip
-    theta = episodes.get("physics_state")[..., 0].float()
-    state_obs = torch.stack([theta.cos(), theta.sin()], dim=-1)
+    physics = episodes.get("physics_state")
+    theta = physics[..., 0 if domain == "pendulum" else 1].float()
+    state_obs = state_observation(physics, domain)
     action = episodes.get("action")
     out = world_model.filter(episodes.get(obs_key), action, sample_latents=False)
     z, saturation = out.z_loc, float((out.y_loc.abs() > 0.99).float().mean())
@@ -253,7 +273,8 @@ def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
     deg = 180.0 / torch.pi
 
     def err(zz):
-        return float(_wrap(_angle(base_model.decode(zz)) - theta.flatten()).abs().mean() * deg)
+        angle = observed_angle(base_model.decode(zz), domain)
+        return float(_wrap(angle - theta.flatten()).abs().mean() * deg)
     return {"identity_r2": float(1 - (z - z_base).pow(2).sum() / spread),
             "linear_r2": r2_score(mapped, z_base), "angle_err": err(z),
             "base_angle_err": err(z_base), "y_saturation": saturation}

@@ -1,8 +1,10 @@
-"""The thesis' curriculum end to end (§5.2): a state-pendulum MBAC base, then pixel MBAC from it.
+"""The thesis' curriculum end to end (§5.2): a state MBAC base, then pixel MBAC from it, on the
+pendulum (``--system pendulum``, the main job) or the cart-pole (``--system cartpole``).
 
-1. Model-based actor-critic on the raw-state pendulum (angles, no velocity): the base task. Its
+1. Model-based actor-critic on the system's raw state (angles, no velocities): the base task. It
+   ends once it has learnt the swing-up (``--state-stop-return``) or at its env-step budget. Its
    final checkpoint carries ψ* and the Fisher F of its world model.
-2. Model-based actor-critic on the pixel pendulum with ``--method bu`` from that checkpoint: ψ is
+2. Model-based actor-critic on the system's pixels with ``--method bu`` from that checkpoint: ψ is
    loaded and the Bayesian-update constraint keeps it near ψ* while the new pixel encoder and
    decoder learn (and optionally ``--agent-from`` the state agent's actor and critic; the actor
    then keeps the state agent's ``--actor-loc-bound``, unless ``--stage-args`` names one). By
@@ -18,6 +20,7 @@ Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/sta
 ``summary.json``) is reused and a killed one resumed when the command is repeated::
 
     python recipes/curriculum_mbac.py --out runs/curriculum
+    python recipes/curriculum_mbac.py --out runs/cartpole --system cartpole
     python recipes/curriculum_mbac.py --out runs/curriculum --pixel-env-steps 100000
     python recipes/curriculum_mbac.py --out runs/curriculum --state-stop-return 0  # whole budget
 
@@ -49,6 +52,9 @@ from mbac_dssm.recipes.command import RUN_ERRORS
 class Config:
     out: str = "runs/curriculum"
     """folder of the two stages (state/, pixels/) and of the summary"""
+    system: Literal["pendulum", "cartpole"] = "pendulum"
+    """the system both stages learn: its state task (<system>-state) is the base, its pixel
+    task (<system>-pixels) the target"""
     seed: int = 0
     """seed of both stages"""
     preset: Literal["auto", "cpu", "full"] = "auto"
@@ -122,16 +128,16 @@ def main(cfg: Config) -> dict:
                   **stage_flags(cfg.stage_args, "--stage-args"))
     pixel_only = stage_flags(cfg.pixel_args, "--pixel-args", (*OWN_FIELDS, "run_name"))
     name = common.pop("run_name", None) or out.name  # the stages log as <name>-state, -pixels
-    # 1. the base task: raw-state pendulum
-    state = stage(out / "state", env="pendulum-state", env_steps=cfg.state_env_steps,
+    # 1. the base task: the system's raw state (angles, no velocities)
+    state = stage(out / "state", env=f"{cfg.system}-state", env_steps=cfg.state_env_steps,
                   stop_return=cfg.state_stop_return, minutes=cfg.state_minutes,
                   run_name=f"{name}-state", **common)
     base = str(out / "state" / "checkpoint.pt")
-    # 2. the target task: pixel pendulum, ψ (and the constraint) from the base
+    # 2. the target task: the system's pixels, ψ (and the constraint) from the base
     if cfg.agent_from_base and "actor_loc_bound" not in common:  # the loaded actor's own form
         saved = json.loads((out / "state" / "config.json").read_text())
         common["actor_loc_bound"] = float(saved.get("actor_loc_bound", 0.0))
-    pixels = stage(out / "pixels", env="pendulum-pixels", method=cfg.method, init_from=base,
+    pixels = stage(out / "pixels", env=f"{cfg.system}-pixels", method=cfg.method, init_from=base,
                    agent_from=base if cfg.agent_from_base else None,
                    agent_from_reward=cfg.agent_from_base,
                    env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes,
@@ -143,7 +149,8 @@ def main(cfg: Config) -> dict:
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
         "random_return": pixels["random_return"], "state_base_return": state["eval_return"],
-        "method": cfg.method, "seed": cfg.seed, "pixel_env_steps": pixels["env_steps"],
+        "system": cfg.system, "method": cfg.method, "seed": cfg.seed,
+        "pixel_env_steps": pixels["env_steps"],
         "state_env_steps": state["env_steps"],
         "wall_s": round(state["wall_s"] + pixels["wall_s"], 1),
         # True where a --minutes cap ended a stage: the figures then depend on the machine
