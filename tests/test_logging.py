@@ -77,6 +77,27 @@ def test_a_killed_and_resumed_mbac_run_logs_what_an_uninterrupted_one_does(tmp_p
     assert videos[0].stat().st_size > 1000 and (cut / "rollout.gif").stat().st_size > 1000
 
 
+def test_a_killed_and_resumed_run_with_the_overlapped_actor_critic_logs_the_same(tmp_path):
+    """With the actor-critic in its own process the resume is as exact: the checkpoint waits for
+    the worker and holds its critic, optimisers and generator."""
+    args = [*MBAC_ARGS, "--overlap-actor-critic"]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    done = _mbac(["--out", str(whole), *args])
+    assert done.returncode == 0, done.stderr[-3000:]
+    killed = _mbac(["--out", str(cut), *args], KILL_STAGE="in-checkpoint", KILL_AT="3")
+    assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    resumed = _mbac(["--resume", str(cut), "--no-progress"])
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    want, got = csv_rows(whole / "logs"), csv_rows(cut / "logs")
+    # a row carries the worker's last finished step: the one before it, or its own at a drain
+    assert len(want["scalars/train/loss_actor.csv"]) >= 6
+    assert_same_log(got, want)
+    a, b = load_checkpoint(whole / "checkpoint.pt"), load_checkpoint(cut / "checkpoint.pt")
+    assert torch.equal(a["actor_critic_worker_rng"], b["actor_critic_worker_rng"])
+    for k, v in a["agent"].items():
+        assert torch.equal(v, b["agent"][k]), k
+
+
 @pytest.fixture(scope="module")
 def tiny_state_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("d") / "pend"

@@ -852,3 +852,48 @@ def test_a_binding_minutes_cap_is_said_in_the_summary_and_a_budget_run_says_it_w
                                    env_steps=240, **tiny))
     assert budget["stopped_by"] == "env_steps" and budget["minutes_cap_bound"] is False
     assert budget["env_steps"] == 240
+
+
+def test_the_overlapped_actor_critic_step_is_the_serial_step_from_the_same_generator(tmp_path):
+    """With --overlap-actor-critic the worker's step reads what the serial step reads (the
+    update's batch, its posterior starts, the transition and reward after the world-model step)
+    and gives the same actor and critic, drawing from its own generator: here the serial step's
+    global generator is set to the worker's seed to compare them."""
+    from mbac_dssm.agents.actor_critic_worker import WORKER_SEED_OFFSET
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the worker's count: the same reductions in both
+
+    def run(name, overlap):
+        torch.manual_seed(0)
+        cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                          out=str(tmp_path / name), traj_len=20, seq_len=8, batch_size=4,
+                          init_steps=40, device="cpu", progress=False, imagine_starts=16,
+                          overlap_actor_critic=overlap)
+        agent = MBACAgent(cfg)
+        agent.collect_warmup()
+        if overlap:
+            agent.update(train_agent=True)
+            state = agent.state_dict()  # drains the worker and takes its state back
+            assert state["actor_critic_worker_rng"] is not None
+        else:
+            batch = agent.loader.sample()
+            agent.model_trainer.step(batch)
+            starts = agent.imagination_starts(batch)
+            torch.manual_seed(cfg.seed + WORKER_SEED_OFFSET)
+            agent.ac_trainer.step(starts)
+        params = [p.detach().clone() for p in (*agent.agent.actor.parameters(),
+                                                *agent.agent.critic.parameters(),
+                                                *agent.world_model.parameters())]
+        agent.close()
+        return params
+
+    try:
+        serial, overlapped = run("serial", False), run("overlap", True)
+    finally:
+        torch.set_num_threads(threads)
+    assert len(serial) == len(overlapped)
+    for p, q in zip(serial, overlapped):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)

@@ -33,6 +33,7 @@ from torchrl.envs import DeviceCastTransform, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
+from mbac_dssm.agents.actor_critic_worker import ActorCriticWorker, imagination_parameters
 from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_rng_state,
                                          load_checkpoint, numpy_rng_state, require_keys,
                                          save_checkpoint, set_global_rng_state,
@@ -165,6 +166,10 @@ class MBACConfig(WorldModelTrainingConfig):
     rewards are in [0, 1] per control step); off: an unbounded regression"""
     actor_critic_updates: int = 1
     """actor-critic steps per world-model step (each from its own draw of imagination starts)"""
+    overlap_actor_critic: bool = False
+    """run each update's actor-critic step in a second process while the main one runs the next
+    world-model step: the same algorithm (each step reads the batch and the weights its own
+    update left), on two cores at once; its random draws come from a generator of its own"""
     actor_loc_bound: float = 0.0
     """keep the actor's location before the tanh in (−b, b), b · tanh(loc / b) (0: unbounded,
     the thesis; DreamerV1: 5)"""
@@ -209,7 +214,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "actor_loc_bound", "expl_epsilon", "reward_from",
                                                "freeze_reward", "imagine_reward_share",
                                                "imagine_transition", "imagine_noise",
-                                               "stop_return")
+                                               "stop_return", "overlap_actor_critic")
 
     def __post_init__(self):
         if self.out is None:
@@ -254,6 +259,9 @@ class MBACConfig(WorldModelTrainingConfig):
         if self.imagine_noise != 1 and self.imagine_transition == "mean":
             raise ConfigError(f"--imagine-noise {self.imagine_noise} scales the imagined draws, "
                               "and --imagine-transition mean draws none: give one of them")
+        if self.overlap_actor_critic and self.actor_critic_updates != 1:
+            raise ConfigError(f"--overlap-actor-critic runs one actor-critic step per update, "
+                              f"--actor-critic-updates {self.actor_critic_updates} asks for more")
         if self.agent_from_reward and not self.agent_from:
             raise ConfigError("--agent-from-reward loads the reward model of --agent-from: give "
                               "--agent-from too (or --reward-from for the reward model alone)")
@@ -293,6 +301,37 @@ def imagination_starts(batch: TensorDictBase, n: int, reward_share: float = 0.0,
     return starts[torch.cat([rewarded, uniform])]
 
 
+def build_latent_agent(cfg: MBACConfig, action_spec) -> LatentAgent:
+    """The reward model, actor and critic of ``cfg`` (on its device, at its MLP precision); the
+    reward model bounded to the env's range, ``[0, action repeat]`` per decision (DMC rewards
+    lie in [0, 1] per control step), with ``reward_bound``."""
+    reward_range = (0.0, float(cfg.action_repeat)) if cfg.reward_bound else None
+    agent = LatentAgent(cfg.d_z, action_spec, reward_hidden=cfg.reward_hidden,
+                        actor_hidden=cfg.actor_hidden, critic_hidden=cfg.critic_hidden,
+                        reward_range=reward_range, actor_loc_bound=cfg.actor_loc_bound)
+    agent = agent.to(cfg.device)
+    set_mlp_precision(agent, cfg.mlp_precision)
+    return agent
+
+
+def build_actor_critic(cfg: MBACConfig, world_model, agent: LatentAgent
+                       ) -> tuple[LatentImaginationEnv, ActorCriticTrainer]:
+    """The imagined env (the world model's transition, ``agent``'s reward model) and the
+    actor-critic trainer over ``agent``'s actor and critic (Algorithm 1, lines 7-10). The
+    bootstrap values are clamped into ``[0, r_max / (1 − γ)]`` with ``value_bound``."""
+    imagined = LatentImaginationEnv(world_model, agent.reward_model, device=cfg.device)
+    imagined.transition_mean = cfg.imagine_transition == "mean"
+    imagined.transition_noise = cfg.imagine_noise
+    value_range = (0.0, cfg.action_repeat / (1.0 - cfg.gamma)) if cfg.value_bound else None
+    loss = ImaginedActorCriticLoss(agent.actor, agent.critic, imagined, horizon=cfg.horizon,
+                                   gamma=cfg.gamma, lmbda=cfg.lmbda,
+                                   entropy_coef=cfg.entropy_coef, return_norm=cfg.return_norm,
+                                   value_range=value_range, actor_objective=cfg.actor_objective)
+    trainer = ActorCriticTrainer(loss, lr_actor=cfg.lr_actor, lr_critic=cfg.lr_critic,
+                                 grad_clip=cfg.ac_grad_clip, target_tau=cfg.target_tau)
+    return imagined, trainer
+
+
 class MBACAgent:
     """One MBAC run built from its config (a fresh run, or :meth:`resume` from its folder).
 
@@ -313,13 +352,8 @@ class MBACAgent:
         self.warmup_env = self._make_env(cfg.seed + 500, cfg.traj_len,
                                          reset_mode=cfg.warmup_reset)
         self.eval_len = standard_episode_steps(cfg.action_repeat)
-        action_spec = self.env.action_spec
-        reward_range = (0.0, float(cfg.action_repeat)) if cfg.reward_bound else None
-        self.agent = LatentAgent(cfg.d_z, action_spec, reward_hidden=cfg.reward_hidden,
-                                 actor_hidden=cfg.actor_hidden, critic_hidden=cfg.critic_hidden,
-                                 reward_range=reward_range,
-                                 actor_loc_bound=cfg.actor_loc_bound).to(cfg.device)
-        set_mlp_precision(self.agent, cfg.mlp_precision)
+        self.action_spec = action_spec = self.env.action_spec
+        self.agent = build_latent_agent(cfg, action_spec)
         if cfg.agent_from:
             self._load_agent_parts(load_checkpoint(cfg.agent_from), "--agent-from",
                                    ("actor.", "critic.", "reward_model.")
@@ -340,20 +374,11 @@ class MBACAgent:
                                         extra_param_groups=reward_groups)
         self.world_model, self.model_trainer = wm.world_model, wm.trainer
         self.rewo = wm.loss.rewo
-        self.imagined = LatentImaginationEnv(self.world_model, self.agent.reward_model,
-                                             device=cfg.device)
-        self.imagined.transition_mean = cfg.imagine_transition == "mean"
-        self.imagined.transition_noise = cfg.imagine_noise
-        ac_loss = ImaginedActorCriticLoss(self.agent.actor, self.agent.critic, self.imagined,
-                                          horizon=cfg.horizon, gamma=cfg.gamma, lmbda=cfg.lmbda,
-                                          entropy_coef=cfg.entropy_coef,
-                                          return_norm=cfg.return_norm,
-                                          value_range=self._value_range(),
-                                          actor_objective=cfg.actor_objective)
-        self.ac_trainer = ActorCriticTrainer(ac_loss, lr_actor=cfg.lr_actor,
-                                             lr_critic=cfg.lr_critic,
-                                             grad_clip=cfg.ac_grad_clip,
-                                             target_tau=cfg.target_tau)
+        self.imagined, self.ac_trainer = build_actor_critic(cfg, self.world_model, self.agent)
+        self.worker: ActorCriticWorker | None = None
+        """with ``overlap_actor_critic``: the process that runs the actor-critic steps (started
+        at the first one)"""
+        self._worker_rng: torch.Tensor | None = None  # its generator, as the checkpoint left it
         # acting: the filter runs inside the policy, its state inside the TensorDict
         from torchrl.modules import AdditiveGaussianModule, EGreedyModule
 
@@ -428,15 +453,11 @@ class MBACAgent:
         threads = torch.get_num_threads()
         for env in (self.acting_env, self.eval_envs, self.eval_env, self.warmup_env, self.env):
             env.close(raise_if_closed=False)
+        if self.worker is not None:
+            self._take_back_actor_critic()
+            self.worker.close()
+            self.worker = None
         torch.set_num_threads(threads)
-
-    def _value_range(self) -> tuple[float, float] | None:
-        """``[0, r_max / (1 − γ)]`` with ``value_bound`` (rewards lie in ``[0, action repeat]``
-        per decision), else None."""
-        cfg = self.cfg
-        if not cfg.value_bound:
-            return None
-        return 0.0, cfg.action_repeat / (1.0 - cfg.gamma)
 
     def _on_model_device(self, env):
         """``env`` (simulated on the CPU) with its outputs on the model's device and the actions
@@ -530,13 +551,45 @@ class MBACAgent:
 
     def update(self, train_agent: bool = True) -> dict[str, float]:
         """Line 6 (model learning) and, with ``train_agent``, lines 7-10 (policy and critic
-        learning in imagination from the batch's posterior latents)."""
+        learning in imagination from the batch's posterior latents). With
+        ``overlap_actor_critic`` the actor-critic step runs in the worker while the next update
+        begins (its logs come with that update's), and the last update of a collect cycle waits
+        for it: the actor acts next."""
         batch = self.loader.sample()
         logs = self.model_trainer.step(batch)
-        if train_agent:
+        if train_agent and self.cfg.overlap_actor_critic:
+            starts = self.imagination_starts(batch).get("z")
+            if self.worker is None:
+                self.worker = ActorCriticWorker(self.cfg, self.world_model, self.agent,
+                                                self.ac_trainer, self.action_spec,
+                                                self._worker_rng, len(starts))
+            logs.update(self.worker.step(starts, imagination_parameters(self.world_model,
+                                                                        self.agent)))
+        elif train_agent:
             for _ in range(self.cfg.actor_critic_updates):
                 logs.update(self.ac_trainer.step(self.imagination_starts(batch)))
         self.counters["updates"] += 1
+        if self.worker is not None and self.cycle_updates >= self.updates_per_cycle:
+            logs.update(self.drain())
+        return logs
+
+    def _take_back_actor_critic(self) -> None:
+        """The worker's actor, critic, trainer and generator into this process (after its
+        pending step)."""
+        if self.worker is not None:
+            self.drain()
+            state = self.worker.state()
+            self.agent.load_state_dict(state["agent"], strict=False)
+            self.ac_trainer.load_state_dict(state["ac_trainer"])
+            self._worker_rng = state["rng"]
+
+    def drain(self) -> dict[str, float]:
+        """Wait for the worker's pending actor-critic step (``overlap_actor_critic``) and take
+        its actor's weights; that step's logs."""
+        if self.worker is None:
+            return {}
+        logs = self.worker.wait()
+        self.worker.actor_into(self.agent.actor)
         return logs
 
     def time_update_parts(self) -> dict[str, float]:
@@ -666,7 +719,10 @@ class MBACAgent:
         self.random_policy.generator.set_state(state["random_policy"])
 
     def state_dict(self) -> dict:
-        """Everything but the replay's contents (a snapshot beside it, see :meth:`save`)."""
+        """Everything but the replay's contents (a snapshot beside it, see :meth:`save`); with
+        the worker of ``overlap_actor_critic`` drained first, its actor, critic, trainer and
+        generator taken back."""
+        self._take_back_actor_critic()
         return {"world_model": self.world_model.state_dict(),
                 "world_model_config": self.world_model.config.as_dict(),
                 "agent": self.agent.state_dict(), "ac_trainer": self.ac_trainer.state_dict(),
@@ -674,7 +730,7 @@ class MBACAgent:
                 "counters": dict(self.counters), "evals": self.evals, "history": self.history,
                 "config": dataclasses.asdict(self.cfg), "env": self.cfg.env,
                 "obs_key": self.obs_key, "replay_len": len(self.replay),
-                "rng": self.rng_state()}
+                "rng": self.rng_state(), "actor_critic_worker_rng": self._worker_rng}
 
     def load_state_dict(self, state: dict) -> None:
         self.world_model.load_state_dict(state["world_model"])
@@ -685,6 +741,7 @@ class MBACAgent:
         self.evals, self.history = list(state["evals"]), list(state["history"])
         self.logger_state = dict(state.get("logger", {}))
         self.set_rng_state(state["rng"])
+        self._worker_rng = state.get("actor_critic_worker_rng")
 
     def save(self, extra: dict | None = None) -> Path:
         """Commit the replay and the checkpoint together: a replay snapshot in a new folder,

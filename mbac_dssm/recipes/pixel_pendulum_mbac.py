@@ -64,6 +64,8 @@ def main(cfg: MBACConfig | Resume) -> dict:
     cfg = agent.cfg
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    elif cfg.overlap_actor_critic:  # the actor-critic worker takes a core of its own
+        torch.set_num_threads(max(1, torch.get_num_threads() - 1))
     logger = make_logger(cfg, agent.out, agent.logger_state)  # a resumed one: as checkpointed
     clock = Clock(agent.counters["wall_s"])
     progress = Progress(agent, logger, clock)
