@@ -5,7 +5,7 @@ network) loaded from a base checkpoint, on validation episodes of a pixel datase
 of ``q_meas(z | y)`` (y from the frame encoder), of ``q_trans(z' | z, u)`` (z ~ N(0, I)), and the
 measurement's weight in the precision-weighted fusion, ``σ_trans² / (σ_meas² + σ_trans²)``,
 before any training. A small weight means the posterior follows the transition and the new frame
-encoder gets little gradient (docs/results.md, the pixel transfer).
+encoder gets little gradient (docs/results.md, "Figure 5.4").
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/fusion_weight.py --base runs/ps-a/checkpoint.pt \\
         --data data/pendulum-pixels-cpu

@@ -13,7 +13,8 @@ windows replayed from its own buffer:
   against the largest possible one, ``r_max / (1 − γ)``.
 
 A transition that does not predict lets imagined latents leave the data in one step; the actor
-then optimises what the reward model and critic extrapolate there (docs/results.md).
+then optimises what the reward model and critic extrapolate there (docs/results.md, "REWO's
+initial phase through the means").
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/imagination_support.py runs/mbac-pix runs/mbac-pix-bu
 """

@@ -39,7 +39,8 @@ _PIXELS = dict(d_y=8, d_z=4, obs_scale=PIXEL_OBS_SCALE, lambda_rec_init=100.0, n
 
 # CPU-sized world-model widths (128 where the thesis has 256, 256 for the 512-wide vector encoder
 # and decoder), the same in every cpu preset so that a cpu base transfers into any cpu target; on
-# pendulum-state they learn as well in the same updates (docs/results.md, "CPU-sized widths").
+# pendulum-state they learn as well in the same updates (docs/results.md, "CPU-sized widths keep
+# the world model's quality").
 _CPU_WM_WIDTHS = dict(vector_hidden=(256, 256), z_hidden=(128, 128), y_dec_hidden=(128, 128),
                       init_hidden=(128, 128))
 
@@ -86,9 +87,9 @@ _MBAC_FULL = dict(d_y=32, d_z=8, conv_channels=(32, 64, 128), batch_size=128, se
 _MBAC_CPU = dict(_CPU_WM_WIDTHS, reward_hidden=(128, 128), critic_hidden=(128, 128), d_y=16,
                  d_z=6, seq_len=32, traj_len=100, collect_every=100, init_steps=2500,
                  imagine_starts=256, return_norm=True, value_bound=True)
-# The agent's learning flags of docs/results.md ("the agent holds the balance"), on state and
-# pixels alike: the advantage form with a bounded location, training trajectories from random
-# states and twice the collection noise (the motor's effect stays in closed-loop data).
+# The agent's learning flags of docs/results.md ("What moved the state agent from 139 to 800"), on
+# state and pixels alike: the advantage form with a bounded location, training trajectories from
+# random states and twice the collection noise (the motor's effect stays in closed-loop data).
 _CPU_AGENT = dict(actor_objective="advantage", actor_loc_bound=5.0, collect_reset="random",
                   expl_noise=0.6)
 MBAC_PRESETS: dict[tuple[str, str], dict] = {

@@ -12,7 +12,7 @@ pendulum (``--system pendulum``, the main job) or the cart-pole (``--system cart
    phase reconstructs through the means, and through the measurement q_meas(z | y) alone as
    well (``--initial-phase-measurement``): the pixel agent's latent space is then the state
    agent's, so the state agent's actor, critic and reward model act on it from the start
-   (docs/results.md, "One latent space").
+   (docs/results.md, "One latent space: why the pixel stage freezes the transition").
 
 Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/state`` and
 ``<out>/pixels``, logged as the runs ``<name>-state`` and ``<name>-pixels`` (``<name>``: a
