@@ -102,9 +102,13 @@ MBAC_PRESETS: dict[tuple[str, str], dict] = {
                                      env_steps=100_000, eval_every=10_000, imagine_starts=0),
     # σ_x = 0.05 (a filter precise to ~1° at the top; ζ_rec keeps the initial phase's switch at
     # the same error) and the agent's learning flags
+    # one update per two collected decisions (the balance comes at about the same env steps
+    # as with one per decision, in half the updates), the actor-critic step beside the world
+    # model's on the second core, and evaluations every 4k env steps (a stop at --stop-return
+    # comes within 1k updates of the balance)
     ("pendulum-state", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, batch_size=64, warmup_updates=1000,
-                                    env_steps=100_000, eval_every=10_000,
-                                    obs_scale=0.05, zeta_rec=-3.08),
+                                    env_steps=100_000, eval_every=4000, collect_every=50,
+                                    overlap_actor_critic=True, obs_scale=0.05, zeta_rec=-3.08),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]

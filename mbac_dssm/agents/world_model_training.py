@@ -99,6 +99,9 @@ class WorldModelTrainingConfig:
     """during REWO's initial phase, also reconstruct through the measurement q_meas(z | y) alone,
     without the fusion (docs/method.md): the frame encoder's whole gradient when a sharp, frozen
     transition would leave it a few per cent"""
+    initial_phase_measurement_every: int = 1
+    """with --initial-phase-measurement, that reconstruction on every n-th step of the windows
+    (1: all): the same expectation for 1/n of its decoder work"""
     psi_lr_scale: float = 0.1
     """pt / bu: learning-rate scale of ψ during the initial phase"""
     new_lr_scale: float | None = None
@@ -149,6 +152,7 @@ class WorldModelTrainingConfig:
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
                                                 "initial_phase_measurement", "new_lr_scale",
+                                                "initial_phase_measurement_every",
                                                 "action_gain", "action_gain_fixed",
                                                 "init_task_parts")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
@@ -246,7 +250,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
                 ma_rate=cfg.ma_rate).to(cfg.device)
     loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
-                    initial_phase_measurement=cfg.initial_phase_measurement)
+                    initial_phase_measurement=cfg.initial_phase_measurement,
+                    measurement_every=cfg.initial_phase_measurement_every)
     loss.set_keys(observation=obs_key)
     curriculum = None
     if cfg.method == "bu":

@@ -73,8 +73,9 @@ class Config:
     state_minutes: float = 0.0
     """safety cap on the state base's wall-clock minutes (0: none; where it binds the result
     depends on the machine, and both summaries say so: minutes_cap_bound)"""
-    pixel_env_steps: int = 100_000
-    """env-step budget of the pixel agent"""
+    pixel_env_steps: int = 22_000
+    """env-step budget of the pixel agent (what the carried-over agent needs to balance:
+    docs/results.md, "The main job")"""
     pixel_minutes: float = 0.0
     """safety cap on the pixel agent's wall-clock minutes (0: none)"""
     freeze: tuple[str, ...] = ("transition",)
@@ -145,6 +146,9 @@ def main(cfg: Config) -> dict:
                                                  "initial_phase_means": cfg.initial_phase_means,
                                                  "initial_phase_measurement":
                                                      cfg.initial_phase_measurement,
+                                                 # that reconstruction on every fourth step:
+                                                 # the same expectation, a quarter of its cost
+                                                 "initial_phase_measurement_every": 4,
                                                  **common, **pixel_only})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
