@@ -46,12 +46,13 @@ def assert_same_log(got: dict, want: dict) -> None:
 
 
 def test_a_killed_and_resumed_mbac_run_logs_what_an_uninterrupted_one_does(tmp_path):
+    args = [*MBAC_ARGS, "--no-overlap-actor-critic"]  # the serial step: a row per update
     whole, cut = tmp_path / "whole", tmp_path / "cut"
-    done = _mbac(["--out", str(whole), *MBAC_ARGS])
+    done = _mbac(["--out", str(whole), *args])
     assert done.returncode == 0, done.stderr[-3000:]
     # killed inside its third save (update 8): the checkpoint of update 4 survives, and after it
     # the evaluation at 160 and rows 5-8, some in files the actor-critic began after update 4
-    killed = _mbac(["--out", str(cut), *MBAC_ARGS], KILL_STAGE="in-checkpoint", KILL_AT="3")
+    killed = _mbac(["--out", str(cut), *args], KILL_STAGE="in-checkpoint", KILL_AT="3")
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
     assert load_checkpoint(cut / "checkpoint.pt")["counters"]["updates"] == 4
     before = csv_rows(cut / "logs")
@@ -79,13 +80,17 @@ def test_a_killed_and_resumed_mbac_run_logs_what_an_uninterrupted_one_does(tmp_p
 
 def test_a_killed_and_resumed_run_with_the_overlapped_actor_critic_logs_the_same(tmp_path):
     """With the actor-critic in its own process the resume is as exact: the checkpoint waits for
-    the worker and holds its critic, optimisers and generator."""
+    the worker and holds its critic, optimisers and generator. Killed inside its fourth save
+    (update 12): the checkpoint of update 8 holds a worker that had run three steps."""
     args = [*MBAC_ARGS, "--overlap-actor-critic"]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     done = _mbac(["--out", str(whole), *args])
     assert done.returncode == 0, done.stderr[-3000:]
-    killed = _mbac(["--out", str(cut), *args], KILL_STAGE="in-checkpoint", KILL_AT="3")
+    killed = _mbac(["--out", str(cut), *args], KILL_STAGE="in-checkpoint", KILL_AT="4")
     assert killed.returncode == -signal.SIGKILL, killed.stderr[-3000:]
+    survived = load_checkpoint(cut / "checkpoint.pt")
+    assert survived["counters"]["updates"] == 8
+    assert survived["actor_critic_worker_rng"] is not None
     resumed = _mbac(["--resume", str(cut), "--no-progress"])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     want, got = csv_rows(whole / "logs"), csv_rows(cut / "logs")

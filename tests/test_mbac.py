@@ -897,3 +897,34 @@ def test_the_overlapped_actor_critic_step_is_the_serial_step_from_the_same_gener
     assert len(serial) == len(overlapped)
     for p, q in zip(serial, overlapped):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+def test_taking_the_worker_state_back_leaves_the_world_model_and_reward_model_as_they_are(
+        tmp_path):
+    """The worker's copy of the world model is stale but for the transition it reads: a
+    checkpoint that takes the actor-critic back must not write that copy over the encoder,
+    decoder or reward model the main process trains."""
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+
+    cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                      out=str(tmp_path / "run"), traj_len=20, seq_len=8, batch_size=4,
+                      init_steps=40, device="cpu", progress=False, imagine_starts=16,
+                      overlap_actor_critic=True)
+    agent = MBACAgent(cfg)
+    agent.collect_warmup()
+    for _ in range(3):  # the worker starts at the first: the next two move the encoder on
+        agent.update(train_agent=True)
+    before = {k: v.clone() for k, v in agent.world_model.state_dict().items()}
+    reward = {k: v.clone() for k, v in agent.agent.reward_model.state_dict().items()}
+    critic = [p.clone() for p in agent.agent.critic.parameters()]
+    state = agent.state_dict()
+    agent.close()
+    for k, v in agent.world_model.state_dict().items():
+        assert torch.equal(v, before[k]), k
+        assert torch.equal(state["world_model"][k], before[k]), k
+    for k, v in agent.agent.reward_model.state_dict().items():
+        assert torch.equal(v, reward[k]), k
+    # while the worker's critic did come back (three steps on from the main process's copy)
+    assert any(not torch.equal(p, q) for p, q in zip(agent.agent.critic.parameters(), critic))
+    assert not any(k.startswith("imagined_env.") for k in state["ac_trainer"]["loss"])

@@ -64,7 +64,7 @@ def test_two_workers_collect_two_different_trajectories_a_cycle_and_a_resume_con
     assert agent.counters["episodes"] == 2 + 2 and agent.updates == 2 + 2 * 3
     agent.save()
     second = _cycle(agent, batches)
-    weights = {k: v.clone() for k, v in agent.agent.state_dict().items()}
+    weights = agent.state_dict()["agent"]  # with the actor-critic worker's critic taken back
     collector.shutdown(close_env=False)
     agent.close()
 
@@ -73,16 +73,17 @@ def test_two_workers_collect_two_different_trajectories_a_cycle_and_a_resume_con
     collector = resumed.collector()
     again = _cycle(resumed, iter(collector))
     collector.shutdown(close_env=False)
+    resumed_weights = resumed.state_dict()["agent"]
     resumed.close()
     # the workers' start-state RNGs came back with the checkpoint: the same starts, the same run
     assert torch.equal(again["physics_state"], second["physics_state"])
     assert torch.equal(again["action"], second["action"])
-    assert all(torch.equal(v, weights[k]) for k, v in resumed.agent.state_dict().items())
+    assert all(torch.equal(v, weights[k]) for k, v in resumed_weights.items())
 
 
 def test_the_recipe_with_two_workers_keeps_updates_per_collected_decision(tmp_path):
     from mbac_dssm.data import read_memmap_tree
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     cfg = _config(out=str(tmp_path / "run"), env_steps=480)  # 160 warm-up + 2 cycles of 2 x 80
     summary = mbac.main(cfg)

@@ -8,6 +8,10 @@ from torchrl.objectives import LossModule, SoftUpdate
 from mbac_dssm.agents.world_model_training import NonFiniteLossError
 
 
+IMAGINATION_PREFIX = "imagined_env."
+"""the keys of the loss's state that are the imagined env's (world model, reward model)"""
+
+
 class ActorCriticTrainer:
     """Optimise the actor and the critic of an imagined actor-critic loss, as
     :class:`~mbac_dssm.agents.world_model_training.WorldModelTrainer` does for the world model.
@@ -70,13 +74,23 @@ class ActorCriticTrainer:
         return logs
 
     def state_dict(self) -> dict:
-        """The loss (critic, target critic), both optimisers and the update count (the actor's
-        weights are saved with the agent)."""
-        return {"loss": self.loss.state_dict(), "actor_opt": self.actor_opt.state_dict(),
+        """The loss's own state (critic, target critic, return range), both optimisers and the
+        update count. Not the world model and reward model the loss imagines through: they are
+        saved with their owners, and a copy of them here (e.g. a worker process's, see
+        :mod:`~mbac_dssm.agents.actor_critic_worker`) must never overwrite theirs."""
+        return {"loss": {k: v for k, v in self.loss.state_dict().items()
+                         if not k.startswith(IMAGINATION_PREFIX)},
+                "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(), "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
+        """Load :meth:`state_dict`'s output (a checkpoint's copy of the imagination's models,
+        as older versions saved it, is ignored: the world model's own entry loads them)."""
+        own = {k: v for k, v in state["loss"].items() if not k.startswith(IMAGINATION_PREFIX)}
+        missing, unexpected = self.loss.load_state_dict(own, strict=False)
+        wrong = [k for k in missing if not k.startswith(IMAGINATION_PREFIX)] + list(unexpected)
+        if wrong:
+            raise RuntimeError(f"actor-critic trainer state does not match the loss: {wrong}")
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_opt.load_state_dict(state["critic_opt"])
         self.updates = int(state["updates"])
