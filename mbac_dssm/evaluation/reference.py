@@ -6,7 +6,8 @@ below the catch angle it pumps energy bang-bang, a = sign(ω) (a = +1 at rest) w
 E = cos θ + ω² / (2 ω₀²) < ``energy_target`` and a = 0 above it; within the catch angle of
 upright a saturated PD law a = clip(−k_p θ − k_d ω, −1, 1) catches and holds. It is not optimal;
 it says what return a simple controller with the true state earns on the same env, start states
-and reward (``benchmarks/swingup_reference.py`` tunes its gains per pole and prints the figures).
+and reward (``python -m mbac_dssm.diagnostics swingup_reference`` tunes its gains per pole and
+prints the figures).
 
 Example:
     >>> from mbac_dssm.envs import make_env

@@ -1,11 +1,12 @@
-"""Acting in the real env for evaluation: episode returns, and a video of real frames beside the
-world model's reconstruction (what the agent believes it sees)."""
+"""Acting in the real env for evaluation: episode returns (and the episodes played), and a video of
+real frames beside the world model's reconstruction (what the agent believes it sees)."""
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -32,16 +33,40 @@ def evaluate_policy(env: EnvBase, policy, *, episodes: int, max_steps: int,
         >>> env.close()
     """
     returns = []
-    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
-    with set_exploration_type(mode):
-        while len(returns) < episodes:
-            td = env.rollout(max_steps, policy=policy, break_when_any_done=False)
-            reward = td["next", "reward"]  # [*batch, max_steps, 1]
-            for episode in reward.reshape(-1, *reward.shape[-2:]):  # one env: a batch of one
-                returns.append(float(episode.sum().cpu()))
+    for td in play_episodes(env, policy, episodes=episodes, max_steps=max_steps,
+                            deterministic=deterministic):
+        reward = td["next", "reward"]  # [*batch, max_steps, 1]
+        for episode in reward.reshape(-1, *reward.shape[-2:]):  # one env: a batch of one
+            returns.append(float(episode.sum().cpu()))
     returns = returns[:episodes]
     return {"mean": float(np.mean(returns)), "std": float(np.std(returns)),
             "returns": returns}
+
+
+@torch.no_grad()
+def play_episodes(env: EnvBase, policy, *, episodes: int, max_steps: int,
+                  deterministic: bool = True) -> list[TensorDictBase]:
+    """The rollouts :func:`evaluate_policy` plays, kept: ``ceil(episodes / B)`` TensorDicts of
+    ``[*batch, max_steps]`` (B envs of a batched env play B episodes a rollout; one env, one),
+    for a reader who wants the episodes themselves, not only their returns.
+
+    Example:
+        >>> from mbac_dssm.envs import make_env
+        >>> from mbac_dssm.envs.policies import UniformRandomPolicy
+        >>> env = make_env("pendulum-state", seed=0, max_steps=10)
+        >>> played = play_episodes(env, UniformRandomPolicy(env.action_spec, seed=0),
+        ...                        episodes=2, max_steps=10, deterministic=False)
+        >>> [td["physics_state"].shape for td in played]
+        [torch.Size([10, 2]), torch.Size([10, 2])]
+        >>> env.close()
+    """
+    rollouts, played = [], 0
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with set_exploration_type(mode):
+        while played < episodes:
+            rollouts.append(env.rollout(max_steps, policy=policy, break_when_any_done=False))
+            played += rollouts[-1].batch_size[:-1].numel()
+    return rollouts
 
 
 @torch.no_grad()

@@ -1,13 +1,16 @@
 """Does imagination stay where the world model was trained? Diagnostics of MBAC runs.
 
-For each run folder (``recipes/pixel_pendulum_mbac.py`` or ``pendulum_state_mbac.py``), on
-windows replayed from its own buffer:
+    python -m mbac_dssm.diagnostics imagination_support runs/mbac-pix runs/mbac-pix-bu
+
+For each MBAC run folder (read from a copy, so a run may still be training), on windows replayed
+from its own buffer:
 
 * the transition's one-step error ``‖μ_trans(z_t, u_t) − z_{t+1}‖`` between filtered posterior
   means, as a ratio to the naive predictor ``z_{t+1} ≈ z_t`` (< 1: the transition predicts);
 * the share of imagined latents outside the box of the batch's posterior latents (widened by
-  10 % of its span per dimension) after 1, 5 and H steps, for the actor's actions and for
-  uniformly random ones;
+  10 % of its span per dimension) after 1, 5 and H steps, for the actor's actions (the
+  actor-critic loss's own imagination, ``ImaginedActorCriticLoss.imagine``) and for uniformly
+  random ones (``MultiLevelDVBF.imagine``);
 * the mean reward per decision: observed in the batch, predicted on the posterior latents, and
   predicted along the actor's imagined rollouts; the critic's mean value on posterior latents
   against the largest possible one, ``r_max / (1 − γ)``.
@@ -15,17 +18,14 @@ windows replayed from its own buffer:
 A transition that does not predict lets imagined latents leave the data in one step; the actor
 then optimises what the reward model and critic extrapolate there (docs/results.md, "REWO's
 initial phase through the means").
-
-    MUJOCO_GL=egl .venv/bin/python benchmarks/imagination_support.py runs/mbac-pix runs/mbac-pix-bu
 """
 from __future__ import annotations
-
-import argparse
 
 import torch
 from tensordict import TensorDict
 
 from mbac_dssm.agents.mbac import MBACAgent
+from mbac_dssm.diagnostics.common import diagnostic_parser, resumed_copy
 
 
 def outside_share(z: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> float:
@@ -51,11 +51,8 @@ def diagnose(run: MBACAgent, starts: int, batches: int) -> dict:
         pick = torch.randperm(flat.shape[0])[:starts]
         traj = run.ac_trainer.loss.imagine(TensorDict(z=flat[pick], batch_size=[len(pick)]))
         actor_z = traj.get(("next", "z"))
-        zz, random_z = flat[pick], []
-        for _ in range(run.cfg.horizon):
-            zz = wm.transition_step(zz, torch.rand(len(pick), u.shape[-1]) * 2 - 1)[0]
-            random_z.append(zz)
-        random_z = torch.stack(random_z, 1)
+        random_z = wm.imagine(flat[pick], lambda zz: torch.rand(len(zz), u.shape[-1]) * 2 - 1,
+                              run.cfg.horizon).z[:, 1:]
         steps = sorted({0, 4, run.cfg.horizon - 1})
         r_post = run.agent.reward_model(TensorDict(z=flat, action=u.reshape(-1, u.shape[-1]),
                                                    batch_size=[flat.shape[0]]))["reward"]
@@ -75,18 +72,18 @@ def diagnose(run: MBACAgent, starts: int, batches: int) -> dict:
     return out
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
     parser.add_argument("runs", nargs="+", help="MBAC run folders")
     parser.add_argument("--starts", type=int, default=256, help="imagination starts per batch")
     parser.add_argument("--batches", type=int, default=4, help="replayed batches per run")
     parser.add_argument("--threads", type=int, default=1)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     for folder in args.runs:
         torch.manual_seed(0)
-        d = diagnose(MBACAgent.resume(folder, progress=False), args.starts, args.batches)
+        with resumed_copy(folder, progress=False) as run:
+            d = diagnose(run, args.starts, args.batches)
         actor = " / ".join(f"{v:.2f}" for k, v in d.items() if k.startswith("outside_actor"))
         rand = " / ".join(f"{v:.2f}" for k, v in d.items() if k.startswith("outside_random"))
         print(f"{folder}\n  one-step error / naive {d['one_step_error_ratio']:.3f}"

@@ -1,12 +1,12 @@
-"""Does a pendulum MBAC run's critic value the swing-up? Its V(z) and actions along standard
-episodes, under the run's policy and under an energy pump.
+"""Does a pendulum MBAC run's critic value the swing-up? V(z) and actions along its episodes.
 
-    python benchmarks/critic_values.py runs/mbac-heavy --episodes 3
-    python benchmarks/critic_values.py runs/mbac-heavy --episodes 0 --upright 0 3 -3 6 10 20
-    python benchmarks/critic_values.py runs/mbac-heavy --episodes 0 --upright 0 \
+    python -m mbac_dssm.diagnostics critic_values runs/mbac-heavy --episodes 3
+    python -m mbac_dssm.diagnostics critic_values runs/mbac-heavy --episodes 0 \\
+        --upright 0 3 -3 6 10 20
+    python -m mbac_dssm.diagnostics critic_values runs/mbac-heavy --episodes 0 --upright 0 \
         --imagine-hold 60 --base runs/curriculum/state/checkpoint.pt
 
-Plays the run's deterministic policy (the filter and the actor, as the evaluation does) from
+Plays the run's deterministic policy (the filter and the actor, the evaluation's episodes) from
 DMC's start, then the same number of episodes under a pump that reads the simulator's state and
 pushes with the swing, a = sign(ω) (the filter still runs, so V(z) is the critic's value of the
 posterior it would act on; ``--no-pump``: the policy's episodes only). Per episode it prints
@@ -20,7 +20,8 @@ swing-up rises with E below 1; a flat V at low E with actions near 0 is a policy
 bottom. ``--upright DEG ...`` also plays one standard episode per angle from rest at that angle
 from upright (the simulator set after DMC's reset): does the policy hold the pole it is given?
 ``--imagine-hold H`` then imagines H steps from the first such episode's held posteriors, with
-the actor's and the transition's noise each on or off: does imagination keep the hold?
+the actor's and the transition's noise each on or off (the run's imagined env,
+``LatentImaginationEnv``): does imagination keep the hold?
 ``--imagine-vs-real H`` imagines H steps from every posterior of the policy's episodes with the
 deterministic actor (the one that acted) and sets the imagined reward beside the real reward of
 the episode's next H decisions, in the same energy bands: where is imagination optimistic?
@@ -33,21 +34,20 @@ package carries). Reads ``checkpoint.pt`` only (the run folder is copied first).
 """
 from __future__ import annotations
 
-import argparse
 import math
-import shutil
-import tempfile
 
-import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
 import torch
-from tensordict.nn import TensorDictModuleBase, TensorDictSequential
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from mbac_dssm.agents.mbac import MBACAgent
-from mbac_dssm.agents.online_filter import OnlineFilter, RecordAction
+from mbac_dssm.agents.online_filter import acting_policy
 from mbac_dssm.agents.transfer import world_model_of
+from mbac_dssm.diagnostics.common import diagnostic_parser, evaluation_episodes, resumed_copy
 from mbac_dssm.evaluation.reference import (UPRIGHT_COS, pendulum_energy, swing_up_time,
                                             top_entries)
+from mbac_dssm.evaluation.rollouts import play_episodes
 
 ENERGY_BANDS = ((-1.5, -0.5), (-0.5, 0.0), (0.0, 0.5), (0.5, 1.0), (1.0, 1.5), (1.5, 100.0))
 
@@ -104,8 +104,8 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
     what its motor recovers from (a saturated PD controller on the true state holds it from 3°
     at rest, not after those two decisions)."""
     k = agent.world_model.config.k_init
-    policy = TensorDictSequential(OnlineFilter(agent.world_model, agent.obs_key),
-                                  agent.agent.actor, StillUntilFiltered(k), RecordAction(k))
+    policy = acting_policy(agent.world_model, agent.agent.actor, agent.obs_key,
+                           StillUntilFiltered(k))
     sim = agent._sims()["eval_env"]
     dmc_reset, dmc_step, start = sim.reset, sim.step, {}
 
@@ -130,51 +130,67 @@ def hold_from_rest(agent: MBACAgent, angles, seed: int) -> list:
     episodes = []
     try:
         torch.manual_seed(seed)
-        with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-            for deg in angles:
-                start["theta"] = math.radians(deg)
-                td = agent.eval_env.rollout(agent.eval_len, policy=policy)
-                episodes.append(td)
-                up = torch.cos(td["physics_state"][:, 0]) > UPRIGHT_COS
-                off = int((~up).nonzero()[0]) if not up.all() else up.numel()
-                action = [f"{float(a):+.2f}" for a in td["action"][:6, 0]]
-                print(f"from rest {deg:+5.1f}° off upright: return "
-                      f"{float(td['next', 'reward'].sum()):6.1f}, within 8° {int(up.sum())} of "
-                      f"{up.numel()} decisions, first outside at {off}; actions {' '.join(action)}")
+        for deg in angles:
+            start["theta"] = math.radians(deg)
+            td, = play_episodes(agent.eval_env, policy, episodes=1, max_steps=agent.eval_len)
+            episodes.append(td)
+            up = torch.cos(td["physics_state"][:, 0]) > UPRIGHT_COS
+            off = int((~up).nonzero()[0]) if not up.all() else up.numel()
+            action = [f"{float(a):+.2f}" for a in td["action"][:6, 0]]
+            print(f"from rest {deg:+5.1f}° off upright: return "
+                  f"{float(td['next', 'reward'].sum()):6.1f}, within 8° {int(up.sum())} of "
+                  f"{up.numel()} decisions, first outside at {off}; actions {' '.join(action)}")
     finally:
         sim.reset, sim.step = dmc_reset, dmc_step
     return episodes
 
 
-def imagine(agent: MBACAgent, z: torch.Tensor, horizon: int, actor_type: ExplorationType,
-            step_type: ExplorationType, each=None) -> torch.Tensor:
-    """Imagined rewards ``[N, horizon]`` from latents ``z`` ``[N, d_z]``: the run's actor under
-    ``actor_type`` and its transition under ``step_type`` (a draw at the run's
-    ``--imagine-noise`` under ``RANDOM``, the mean otherwise); ``each(t, z_t)`` sees every
-    imagined latent. Leaves the imagined env's ``transition_mean`` as it was."""
-    from tensordict import TensorDict
-    from torchrl.envs.utils import step_mdp
+class Under(TensorDictModuleBase):
+    """``module`` under the exploration type ``mode``, whatever the caller's: an actor that
+    takes its mean beside a transition that draws. Keys: ``module``'s."""
 
-    actor, env = agent.agent.actor, agent.imagined
-    run_mean = env.transition_mean  # the run's --imagine-transition, set back below
-    env.transition_mean = step_type is not ExplorationType.RANDOM
+    def __init__(self, module: TensorDictModuleBase, mode: ExplorationType):
+        super().__init__()
+        self.module, self.mode = module, mode
+        self.in_keys, self.out_keys = module.in_keys, module.out_keys
+
+    def forward(self, tensordict):
+        with set_exploration_type(self.mode):
+            return self.module(tensordict)
+
+
+def imagine(agent: MBACAgent, z: torch.Tensor, horizon: int, actor_type: ExplorationType,
+            step_type: ExplorationType) -> TensorDictBase:
+    """``horizon`` imagined steps ``[N, horizon]`` from latents ``z`` ``[N, d_z]`` in the run's
+    :class:`~mbac_dssm.agents.imagined_env.LatentImaginationEnv`: its actor under
+    ``actor_type`` and its transition under ``step_type`` (a draw under ``RANDOM``, the mean
+    otherwise, whatever the run's ``--imagine-transition``: the env's ``transition_mean`` is
+    off while it rolls and set back after)."""
+    env = agent.imagined
+    run_mean, env.transition_mean = env.transition_mean, False
     torch.manual_seed(0)
-    td = env.reset(TensorDict(z=z.clone(), batch_size=[z.shape[0]]))
-    rewards = []
     try:
-        with torch.no_grad():
-            for t in range(horizon):
-                if each is not None:
-                    each(t, td["z"])
-                with set_exploration_type(actor_type):
-                    td = actor(td)
-                with set_exploration_type(step_type):
-                    td = env.step(td)
-                rewards.append(td["next", "reward"].squeeze(-1))
-                td = step_mdp(td)
+        with torch.no_grad(), set_exploration_type(step_type):
+            return env.rollout(horizon, policy=Under(agent.agent.actor, actor_type),
+                               auto_reset=False, tensordict=env.reset(
+                                   TensorDict(z=z.clone(), batch_size=[z.shape[0]])))
     finally:
         env.transition_mean = run_mean
-    return torch.stack(rewards, 1)
+
+
+def imagined_reward(traj: TensorDictBase) -> torch.Tensor:
+    """The rewards ``[N, H]`` of an :func:`imagine` trajectory."""
+    return traj["next", "reward"].squeeze(-1)
+
+
+@torch.no_grad()
+def decoded_speed(base, z: torch.Tensor, dt: float) -> torch.Tensor:
+    """The mean |ω| (rad/s) ``[N]`` that ``base``'s decoder reads from the latents ``z``
+    ``[N, H + 1, d_z]``, ``dt`` seconds apart: the mean |wrapped angle step| over ``dt``."""
+    x = base.decode(z)
+    step = torch.atan2(x[..., 1], x[..., 0]).diff(dim=1)
+    step = torch.remainder(step + math.pi, 2 * math.pi) - math.pi
+    return step.abs().mean(-1) / dt
 
 
 def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
@@ -185,15 +201,13 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
     whose z the run shares, e.g. the curriculum's state stage), the mean |angle| its decoder
     reads from the imagined z every 5 steps. A hold that the real env keeps and imagination
     loses is one that the critic cannot value."""
-    from tensordict import TensorDict
-
     held = torch.cos(episode["physics_state"][:, 0]) > UPRIGHT_COS
     held[:20] = False
     z = episode["z"][held]
     if not z.shape[0]:
         print("imagined hold: the real episode held no decision after its 20th")
         return
-    env, cfg = agent.imagined, agent.cfg
+    cfg = agent.cfg
 
     def angle(zz):
         x = base.decode(zz)
@@ -207,10 +221,10 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
         late = max(0, horizon - 15)
         for actor_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
             for step_type in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
-                angles = []
-                r = imagine(agent, z, horizon, actor_type, step_type,
-                            None if base is None else
-                            lambda t, zz: t % 5 or angles.append(f"{angle(zz):.1f}"))
+                traj = imagine(agent, z, horizon, actor_type, step_type)
+                r = imagined_reward(traj)
+                angles = [] if base is None else [f"{angle(zz):.1f}"
+                                                  for zz in traj["z"][:, ::5].unbind(1)]
                 print(f"  actor {'draws' if actor_type is ExplorationType.RANDOM else 'mean '}, "
                       f"transition {'draws' if step_type is ExplorationType.RANDOM else 'mean '}"
                       f": reward per step {float(r[:, :15].mean()):.2f} (steps 0-15), "
@@ -221,7 +235,7 @@ def imagined_hold(agent: MBACAgent, episode, horizon: int, base=None) -> None:
 def imagined_against_real(agent: MBACAgent, episodes, horizon: int, base=None) -> None:
     """From each posterior z_t of the real ``episodes`` (the deterministic policy's, t ≥ 20 and
     H decisions before the end), imagine ``horizon`` steps under the deterministic actor, the
-    transition drawing (its run's spread, ``--imagine-noise``) and taking its mean, and print
+    transition drawing and taking its mean, and print
     per energy band of the real state at t the mean imagined reward over the H steps beside the
     real reward of decisions t … t + H − 1 of the same episode (the same policy acting on the
     filter's posteriors), and the reward model read on the real posteriors and actions of those
@@ -235,7 +249,6 @@ def imagined_against_real(agent: MBACAgent, episodes, horizon: int, base=None) -
         print(f"imagine-vs-real: episodes shorter than {skip + horizon} decisions")
         return
     starts = [td[skip:td.shape[0] - horizon] for td in kept]
-    from tensordict import TensorDict
 
     def windows(per_decision):  # the mean over decisions t … t + H − 1, for each start t
         return per_decision.unfold(0, horizon, 1)[skip:-1].mean(-1)
@@ -248,21 +261,18 @@ def imagined_against_real(agent: MBACAgent, episodes, horizon: int, base=None) -
     e = torch.cat([pendulum_energy(td["physics_state"]) for td in starts])
     z = torch.cat([td["z"] for td in starts])
     det, rnd = ExplorationType.DETERMINISTIC, ExplorationType.RANDOM
-    imagined = {name: imagine(agent, z, horizon, det, step).mean(-1)
-                for name, step in (("draws", rnd), ("mean", det))}
-    env = agent.imagined
+    trajs = {name: imagine(agent, z, horizon, det, step)
+             for name, step in (("draws", rnd), ("mean", det))}
+    imagined = {name: imagined_reward(traj).mean(-1) for name, traj in trajs.items()}
     speed = None
     if base is not None:  # |ω| over the window: the real one against the imagined (mean) one
-        seen = []
-        imagine(agent, z, horizon + 1, det, det, lambda t, zz: seen.append(base.decode(zz)))
-        x = torch.stack(seen, 1)
-        theta = torch.atan2(x[..., 1], x[..., 0])
+        mean = trajs["mean"]  # z_0 … z_H
+        zs = torch.cat([mean["z"], mean["next", "z"][:, -1:]], 1)
         dt = agent.cfg.action_repeat * 0.02  # DMC pendulum's control step
-        step = torch.remainder(theta.diff(dim=1) + math.pi, 2 * math.pi) - math.pi
         speed = (torch.cat([windows(td["physics_state"][:, 1].abs()) for td in kept]),
-                 step.abs().mean(-1) / dt)
+                 decoded_speed(base, zs, dt))
     print(f"imagined against real reward per decision over {horizon} decisions, from "
-          f"{z.shape[0]} posteriors (transition draws at {env.transition_noise:g} of its spread)")
+          f"{z.shape[0]} posteriors")
     print("energy E           n   real  r(real z)  imagined draws  imagined mean"
           + ("  |ω| real  |ω| imagined" if speed else ""))
     for label, m in bands(e):
@@ -290,10 +300,7 @@ def open_loop_speed(agent: MBACAgent, episodes, horizon: int, base) -> None:
             z, u = td["z"][20:n], td["action"]
             plans = torch.stack([u[t:t + horizon] for t in range(20, n)])
             zs = torch.cat([z.unsqueeze(1), wm.rollout(z, plans)], 1)
-            x = base.decode(zs)
-            step = torch.atan2(x[..., 1], x[..., 0]).diff(dim=1)
-            step = torch.remainder(step + math.pi, 2 * math.pi) - math.pi
-            modelled.append(step.abs().mean(-1) / dt)
+            modelled.append(decoded_speed(base, zs, dt))
             omega = td["physics_state"][:, 1].abs()
             real.append(torch.stack([omega[t:t + horizon].mean() for t in range(20, n)]))
             e.append(pendulum_energy(td["physics_state"][20:n]))
@@ -308,9 +315,40 @@ def open_loop_speed(agent: MBACAgent, episodes, horizon: int, base) -> None:
                   f"  {float(modelled[m].mean()):10.2f}")
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+@torch.no_grad()
+def pool(agent: MBACAgent, name: str, episodes, every: int) -> list[torch.Tensor]:
+    """Print each of the ``episodes`` that policy ``name`` played (its return, swing-up time and
+    entries into the 8° band, then every ``every``-th decision's state, action, the actor's
+    action, V(z) and the reward over the next ``every`` decisions), and the swing-up times over
+    them; return, pooled over the episodes, the energy, V(z) and the actor's |action| of every
+    decision."""
+    rows, times, entries = [], [], []
+    for i, td in enumerate(episodes):
+        value = agent.agent.critic(td.select("z").clone()).get("state_value").squeeze(-1)
+        state, reward = td["physics_state"], td["next", "reward"].squeeze(-1)
+        action = td["action"].squeeze(-1)
+        actor = td.get("actor_action", td["action"]).squeeze(-1)
+        times.append(swing_up_time(td["next", "physics_state"]))
+        entries.append(top_entries(td["next", "physics_state"]))
+        print(f"{name}, episode {i}: start {math.degrees(float(state[0, 0])):.0f}°, "
+              f"return {float(reward.sum()):.1f}, within 8° for good from decision "
+              f"{times[-1]} of {reward.shape[0]}, entered the 8° band "
+              f"{entries[-1]} time(s)")
+        for s in range(0, reward.shape[0], every):
+            print(f"  {s:3d}: cos θ {math.cos(float(state[s, 0])):+.2f}  "
+                  f"ω {float(state[s, 1]):+5.1f}  a {float(action[s]):+.2f}  "
+                  f"actor {float(actor[s]):+.2f}  V {float(value[s]):7.1f}  "
+                  f"reward {float(reward[s:s + every].sum()):4.1f}")
+        rows.append((pendulum_energy(state), value, actor.abs()))
+    if times:
+        print(f"{name}: within 8° for good from decision {sum(times) / len(times):.0f} "
+              f"[{min(times)}, {max(times)}] (mean [min, max]); entries into the band "
+              f"{sum(entries) / len(entries):.1f} (a catch at the first pass: 1)")
+    return [torch.cat(x) for x in zip(*rows)]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
     parser.add_argument("run", help="an MBAC run folder on a pendulum task (state or pixels)")
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=7)
@@ -326,59 +364,29 @@ def main() -> None:
                         "and compare with the real reward of the next H decisions")
     parser.add_argument("--base", help="state-pendulum checkpoint whose decoder reads the "
                         "imagined z's angle (the run's z in its coordinates)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.imagine_hold and not args.upright:
         parser.error("--imagine-hold imagines from an --upright episode: give --upright too")
-    with tempfile.TemporaryDirectory() as tmp:  # resume reads (and tidies) a folder: a copy
-        shutil.copytree(args.run, f"{tmp}/run", ignore=shutil.ignore_patterns(".replay-live"))
-        agent = MBACAgent.resume(f"{tmp}/run")
+    with resumed_copy(args.run) as agent:
         if not agent.cfg.env.startswith("pendulum"):
             raise SystemExit(f"error: critic_values reads a pendulum's state, not {agent.cfg.env}")
-        critic, world_model = agent.agent.critic, agent.world_model
-        pump = TensorDictSequential(OnlineFilter(world_model, agent.obs_key), agent.agent.actor,
-                                    EnergyPump(), RecordAction(world_model.config.k_init))
+        pump = acting_policy(agent.world_model, agent.agent.actor, agent.obs_key, EnergyPump())
         if args.upright:
             episodes = hold_from_rest(agent, args.upright, args.seed)
             if args.imagine_hold:
                 base = world_model_of(args.base)[0] if args.base else None
                 imagined_hold(agent, episodes[0], args.imagine_hold, base)
-        pooled, played = {}, {}
         policies = {"policy": agent.policy, **({} if args.no_pump else {"pump": pump})}
-        for name, policy in policies.items():
-            torch.manual_seed(args.seed)
-            rows, times, entries = [], [], []
-            with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
-                for i in range(args.episodes):
-                    td = agent.eval_env.rollout(agent.eval_len, policy=policy)
-                    value = critic(td.select("z").clone()).get("state_value").squeeze(-1)
-                    state, reward = td["physics_state"], td["next", "reward"].squeeze(-1)
-                    action = td["action"].squeeze(-1)
-                    actor = td.get("actor_action", td["action"]).squeeze(-1)
-                    times.append(swing_up_time(td["next", "physics_state"]))
-                    entries.append(top_entries(td["next", "physics_state"]))
-                    print(f"{name}, episode {i}: start {math.degrees(float(state[0, 0])):.0f}°, "
-                          f"return {float(reward.sum()):.1f}, within 8° for good from decision "
-                          f"{times[-1]} of {reward.shape[0]}, entered the 8° band "
-                          f"{entries[-1]} time(s)")
-                    for s in range(0, reward.shape[0], args.every):
-                        print(f"  {s:3d}: cos θ {math.cos(float(state[s, 0])):+.2f}  "
-                              f"ω {float(state[s, 1]):+5.1f}  a {float(action[s]):+.2f}  "
-                              f"actor {float(actor[s]):+.2f}  V {float(value[s]):7.1f}  "
-                              f"reward {float(reward[s:s + args.every].sum()):4.1f}")
-                    rows.append((pendulum_energy(state), value, actor.abs()))
-                    played.setdefault(name, []).append(td)
-            pooled[name] = [torch.cat(x) for x in zip(*rows)]
-            if times:
-                print(f"{name}: within 8° for good from decision {sum(times) / len(times):.0f} "
-                      f"[{min(times)}, {max(times)}] (mean [min, max]); entries into the band "
-                      f"{sum(entries) / len(entries):.1f} (a catch at the first pass: 1)")
+        played = {name: evaluation_episodes(agent, policy, args.episodes, args.seed)
+                  for name, policy in policies.items()}
+        pooled = {name: pool(agent, name, episodes, args.every)
+                  for name, episodes in played.items()}
         if args.imagine_vs_real and args.episodes:
             base = world_model_of(args.base)[0] if args.base else None
             imagined_against_real(agent, played["policy"], args.imagine_vs_real, base)
             if base is not None:
                 open_loop_speed(agent, played["policy"] + played.get("pump", []),
                                 args.imagine_vs_real, base)
-        agent.close()
     if not args.episodes:
         return
     print("energy E        " + "".join(f"{name + ' n':>10} {'V(z)':>6}  {'|actor|':>7}"

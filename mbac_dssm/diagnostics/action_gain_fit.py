@@ -1,6 +1,6 @@
 """Which action gain do a run's own latent coordinates imply?
 
-    python benchmarks/action_gain_fit.py runs/heavy --windows 48
+    python -m mbac_dssm.diagnostics action_gain_fit runs/heavy --windows 48
 
 Reads the run's ``checkpoint.pt`` and the replay snapshot it names, filters ``--windows``
 replayed windows (the run's ``--seq-len``, inside one trajectory) with the run's world model,
@@ -14,11 +14,8 @@ needs where the balance is held (a base that under-learnt the motor there wants 
 """
 from __future__ import annotations
 
-import argparse
 import math
 from pathlib import Path
-
-import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
 
 import torch
 
@@ -26,6 +23,7 @@ from mbac_dssm.agents.transfer import with_action_gain, world_model_of
 from mbac_dssm.data import obs_key_for
 from mbac_dssm.data.dataset import TRAJ_KEY
 from mbac_dssm.data.memmap import read_memmap_tree
+from mbac_dssm.diagnostics.common import diagnostic_parser
 from mbac_dssm.modules.distributions import gaussian_nll
 
 GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0, 1.5, 2.0)
@@ -67,15 +65,14 @@ def gain_nll(model, ckpt: dict, run: Path, windows: int, seed: int = 0,
     return out, int(keep.sum())
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
     parser.add_argument("run", help="an MBAC run folder")
     parser.add_argument("--windows", type=int, default=48)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--top", type=float, help="only steps from a pole within this many "
                         "degrees of upright (pendulum runs; their replay keeps the true state)")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.set_num_threads(1)
     run = Path(args.run)
     model, ckpt = world_model_of(run / "checkpoint.pt")

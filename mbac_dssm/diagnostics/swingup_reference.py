@@ -1,9 +1,10 @@
-"""What return can a controller that knows the pendulum earn? A reference ceiling for the
-agents' returns, on the light and the heavy pole.
+"""What return can a controller that knows the pendulum earn? The ceiling of the agents' returns.
 
-    python benchmarks/swingup_reference.py
-    python benchmarks/swingup_reference.py --mass-scales 2 --episodes 20 --kp 10 20 --kd 2
+    python -m mbac_dssm.diagnostics swingup_reference
+    python -m mbac_dssm.diagnostics swingup_reference --mass-scales 2 --episodes 20 \\
+        --kp 10 20 --kd 2
 
+On the light and the heavy pole,
 :class:`~mbac_dssm.evaluation.reference.SwingUpController` on the simulator's true state, one
 action per decision like the agents (action repeat 4, DMC's start and reward, the standard
 1000-env-step episode): an energy pump a = sign(ω) below the catch angle while the energy is
@@ -19,14 +20,13 @@ angular acceleration halves and the pump needs more swings.
 """
 from __future__ import annotations
 
-import argparse
 import itertools
 import math
 
-import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
 import torch
 from tqdm import tqdm
 
+from mbac_dssm.diagnostics.common import diagnostic_parser
 from mbac_dssm.envs import make_env
 from mbac_dssm.evaluation.reference import SwingUpController, play
 
@@ -46,8 +46,8 @@ def tune(mass_scale: float, grid: dict, episodes: int, seed: int) -> tuple[dict,
     return best, best_return
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
     parser.add_argument("--mass-scales", type=float, nargs="+", default=[1.0, 2.0])
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--tune-episodes", type=int, default=10)
@@ -56,7 +56,7 @@ def main() -> None:
     parser.add_argument("--kd", type=float, nargs="+", default=[1.0, 2.0])
     parser.add_argument("--catch-deg", type=float, nargs="+", default=[20.0, 35.0])
     parser.add_argument("--energy-target", type=float, nargs="+", default=[1.0, 1.1])
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.episodes < 1 or args.tune_episodes < 1:
         parser.error("--episodes and --tune-episodes must be at least 1")
     grid = {"kp": args.kp, "kd": args.kd, "catch_deg": args.catch_deg,

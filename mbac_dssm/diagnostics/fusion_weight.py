@@ -7,12 +7,10 @@ measurement's weight in the precision-weighted fusion, ``σ_trans² / (σ_meas²
 before any training. A small weight means the posterior follows the transition and the new frame
 encoder gets little gradient (docs/results.md, "Figure 5.4").
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/fusion_weight.py --base runs/ps-a/checkpoint.pt \\
+    python -m mbac_dssm.diagnostics fusion_weight --base runs/ps-a/checkpoint.pt \\
         --data data/pendulum-pixels-cpu
 """
 from __future__ import annotations
-
-import argparse
 
 import torch
 
@@ -20,17 +18,17 @@ from mbac_dssm.agents.checkpoint import load_checkpoint
 from mbac_dssm.agents.presets import sequence_model_preset
 from mbac_dssm.agents.transfer import load_psi
 from mbac_dssm.data.dataset import SequenceDataset
+from mbac_dssm.diagnostics.common import diagnostic_parser
 from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
     parser.add_argument("--base", required=True, help="base checkpoint holding ψ")
     parser.add_argument("--data", required=True, help="pixel dataset folder")
     parser.add_argument("--preset", default="cpu", help="sequence-model preset of the pixel model")
     parser.add_argument("--episodes", type=int, default=8, help="validation episodes read")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     torch.manual_seed(0)
     base = load_checkpoint(args.base)
     wm_cfg = base["world_model_config"]

@@ -1,34 +1,32 @@
 """Does a transferred pendulum agent's latent space mean what its base's does?
 
-    python benchmarks/transfer_alignment.py runs/curriculum/pixels --episodes 8
+    python -m mbac_dssm.diagnostics transfer_alignment runs/curriculum/pixels --episodes 8
 
 Reads the run's ``checkpoint.pt`` (or a checkpoint) and its base (the run's ``--init-from``
 checkpoint, or ``--base``), plays ``--episodes`` random-action episodes of ``--steps`` decisions
 from random states (uniform angle and velocity) in the run's env, filters them with both models
 (the base reads the true cos θ, sin θ) and prints
-:func:`mbac_dssm.evaluation.metrics.latent_alignment`: how well the run's z equals the base's (an
+:func:`mbac_dssm.evaluation.metrics.latent_alignment` (through
+:func:`mbac_dssm.agents.transfer.transfer_alignment`): how well the run's z equals the base's (an
 actor, critic and reward model carried over from the base act correctly only there), the best
 affine map's R², and the angle the base's decoder reads from either z.
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
-import mbac_dssm  # noqa: F401,I001 -- first: picks MuJoCo's GL backend
-
 from mbac_dssm.agents.transfer import transfer_alignment
+from mbac_dssm.diagnostics.common import diagnostic_parser
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
     parser.add_argument("run", help="an MBAC run folder (or checkpoint) on a pendulum task")
     parser.add_argument("--base", help="the base checkpoint (default: the run's --init-from)")
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--steps", type=int, default=100, help="decisions per episode")
     parser.add_argument("--seed", type=int, default=1)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     path = Path(args.run)
     try:
         out = transfer_alignment(path / "checkpoint.pt" if path.is_dir() else path, args.base,
