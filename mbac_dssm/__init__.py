@@ -7,7 +7,9 @@ Sub-packages, in the order data flows through them:
 * :mod:`mbac_dssm.modules` -- the multi-level fusion DVBF world model and the agent networks;
 * :mod:`mbac_dssm.objectives` -- ELBO, REWO, curriculum (Bayesian update) and actor-critic losses;
 * :mod:`mbac_dssm.agents` -- training loops (sequence model, model-based actor-critic);
-* :mod:`mbac_dssm.evaluation` -- MSE-30, linear probes, plots and videos.
+* :mod:`mbac_dssm.evaluation` -- MSE-30, linear probes, plots and videos;
+* :mod:`mbac_dssm.diagnostics` -- what a trained run's checkpoint and episodes say
+  (``python -m mbac_dssm.diagnostics``).
 """
 import os
 import sys

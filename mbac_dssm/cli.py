@@ -9,8 +9,8 @@ once for the fields that choose a preset (``--env``, ``--preset``, ...), and onc
 preset's values as the parser's defaults, so that ``--help`` and ``--print-config`` show the value
 every field will really have for that env and preset::
 
-    python recipes/pixel_pendulum_mbac.py --env pendulum-state --preset cpu --help
-    python recipes/pixel_pendulum_mbac.py --env pendulum-state --print-config
+    python recipes/train_mbac.py --env pendulum-state --preset cpu --help
+    python recipes/train_mbac.py --env pendulum-state --print-config
 
 We keep this small module rather than tyro or hydra: it reads the same field docstrings and
 ``Literal`` choices as tyro, adds preset-aware defaults (which neither gives without a config
@@ -95,22 +95,60 @@ class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return text if "(default:" in text else super()._get_help_string(action)
 
 
+Groups = tuple[tuple[str, str, tuple[str, ...]], ...]
+"""a config's flags by what they shape: ``(title, one-line heading, field names)`` in order"""
+
+
+def merge_groups(*parts: Groups) -> Groups:
+    """Groups of several configs as one (a subclass's fields join its base's groups of the same
+    title; a heading left empty keeps the first one)."""
+    merged: dict[str, tuple[str, list[str]]] = {}
+    for groups in parts:
+        for title, heading, names in groups:
+            old_heading, old_names = merged.get(title, ("", []))
+            merged[title] = (old_heading or heading, [*old_names, *names])
+    return tuple((title, heading, tuple(names)) for title, (heading, names) in merged.items())
+
+
+def grouped_fields(cls: type) -> list[tuple[str, str, list[str]]]:
+    """The fields of dataclass ``cls`` in its ``FLAG_GROUPS`` (names it lacks dropped), and
+    those in no group under ``other``."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    groups, seen = [], set()
+    for title, heading, members in getattr(cls, "FLAG_GROUPS", ()):
+        members = [n for n in members if n in names and n not in seen]
+        seen.update(members)
+        if members:
+            groups.append((title, heading, members))
+    rest = [n for n in names if n not in seen]
+    if rest:
+        groups.append(("other", "", rest))
+    return groups
+
+
 def build_parser(cls: type, *, description: str | None = None, defaults: dict | None = None,
                  add_help: bool = True) -> argparse.ArgumentParser:
-    """An ``argparse`` parser with one ``--flag`` per field of dataclass ``cls``; ``defaults``
-    replace the dataclass' own defaults (a preset's values)."""
-    parser = argparse.ArgumentParser(description=description, add_help=add_help,
-                                     formatter_class=_HelpFormatter)
+    """An ``argparse`` parser with one ``--flag`` per field of dataclass ``cls``, in the
+    sections of its ``FLAG_GROUPS``; ``defaults`` replace the dataclass' own defaults (a
+    preset's values). Of ``description`` (a recipe's docstring) only the first paragraph is
+    shown: the rest (examples, outputs) is the recipes page's."""
+    summary = " ".join(description.strip().split("\n\n")[0].split()) if description else None
+    parser = argparse.ArgumentParser(description=summary, add_help=add_help,
+                                     usage="%(prog)s [--flag value ...] (--help: the flags by "
+                                           "section)", formatter_class=_HelpFormatter)
     docs = field_docs(cls)
     hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     defaults = defaults or {}
-    for f in dataclasses.fields(cls):
-        ptype, extra = _parser_type(hints[f.name])
-        default = defaults.get(f.name, _default(f))
-        kwargs = {"default": default, "help": docs.get(f.name, ""), **extra}
-        if ptype is not None:
-            kwargs["type"] = ptype
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, **kwargs)
+    for title, heading, names in grouped_fields(cls):
+        group = parser.add_argument_group(title, heading or None)
+        for name in names:
+            ptype, extra = _parser_type(hints[name])
+            default = defaults.get(name, _default(fields[name]))
+            kwargs = {"default": default, "help": docs.get(name, ""), **extra}
+            if ptype is not None:
+                kwargs["type"] = ptype
+            group.add_argument("--" + name.replace("_", "-"), dest=name, **kwargs)
     return parser
 
 
@@ -144,12 +182,15 @@ def parse_config(cls: type[T], argv: Sequence[str] | None = None, *,
             raise ConfigError(str(error)) from None
     parser = build_parser(cls, description=description, defaults=defaults)
     parser.add_argument("--print-config", action="store_true",
-                        help="print the effective config (after the preset) as JSON and exit")
+                        help="print the effective config (after the preset) as JSON, in the "
+                             "sections of --help, and exit")
     args = parser.parse_args(argv)
     printing = args.__dict__.pop("print_config")
     config = _to_config(cls, args)
     if printing:
-        print(json.dumps(dataclasses.asdict(config), indent=2))
+        values = dataclasses.asdict(config)
+        print(json.dumps({title: {n: values[n] for n in names}
+                          for title, _, names in grouped_fields(cls)}, indent=2))
         raise SystemExit(0)
     return config
 
@@ -167,9 +208,20 @@ def given_flags(cls: type, argv: Sequence[str]) -> dict[str, Any]:
 def config_from_dict(cls: type[T], values: dict) -> T:
     """Rebuild a config saved with ``dataclasses.asdict`` (lists back to tuples); a saved key the
     class no longer has, or a field the saved config lacks, raises ``ValueError`` naming it
-    (except the fields in the class' ``ADDED_FIELDS``, added since: they take their defaults)."""
+    (except the fields in the class' ``ADDED_FIELDS``, added since: they take their defaults,
+    and those in its ``REMOVED_FIELDS``, removed since: a saved value equal to the one the code
+    now always uses is dropped, any other is refused, naming the flag)."""
     names = {f.name for f in dataclasses.fields(cls)}
     added = set(getattr(cls, "ADDED_FIELDS", ()))
+    removed = dict(getattr(cls, "REMOVED_FIELDS", {}))
+    values = dict(values)
+    for name, kept in removed.items():
+        if name in values and name not in names:
+            saved = values.pop(name)
+            if saved != kept:
+                raise ValueError(f"this run used {flag(name)} {saved}, which was removed (the code "
+                                 f"now always runs it as {kept}): continue it with the version "
+                                 f"that wrote it")
     unknown, missing = sorted(set(values) - names), sorted(names - set(values) - added)
     if unknown or missing:
         raise ValueError(f"saved config does not match {cls.__name__}: unknown fields {unknown}, "

@@ -1,5 +1,5 @@
-"""Runs mbac_dssm.recipes.pixel_pendulum_mbac (installed: python -m mbac_dssm.recipes.pixel_pendulum_mbac)."""
-from mbac_dssm.recipes.pixel_pendulum_mbac import cli
+"""The old name of recipes/train_mbac.py (it runs every task), kept while users move."""
+from mbac_dssm.recipes.train_mbac import cli
 
 if __name__ == "__main__":
     cli()

@@ -29,7 +29,7 @@ DRIVER = r'''
 import os, signal, sys
 from pathlib import Path
 from mbac_dssm.agents import mbac
-from mbac_dssm.recipes import pixel_pendulum_mbac as recipe
+from mbac_dssm.recipes import train_mbac as recipe
 
 stage, at = os.environ.get("KILL_STAGE", ""), int(os.environ.get("KILL_AT", "0"))
 calls = {"dump": 0, "save": 0}
@@ -178,7 +178,7 @@ REPLAY_CASES = [("checkpoint.pt", h) for h in ("zero-byte", "truncated", "garbag
 
 def test_damaged_or_hostile_run_files_refuse_the_resume_in_one_line_naming_the_path(
         uninterrupted, tmp_path, capsys):
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     for i, (where, how) in enumerate(REPLAY_CASES):
         run, marker = tmp_path / f"run{i}", tmp_path / f"ran-code-{i}"
@@ -252,7 +252,7 @@ MBAC_BAD = [
 
 @pytest.mark.parametrize("flag,value", MBAC_BAD)
 def test_bad_mbac_values_are_refused_in_one_line_before_any_work(flag, value, tmp_path, capsys):
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     out = tmp_path / "run"
     with pytest.raises(SystemExit) as stop:
@@ -265,7 +265,7 @@ def test_bad_mbac_values_are_refused_in_one_line_before_any_work(flag, value, tm
 
 
 def test_bad_run_folders_are_refused_in_one_line(uninterrupted, tmp_path, capsys):
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
     from mbac_dssm.recipes import train_sequence_model as seq
 
     a_file = tmp_path / "file"

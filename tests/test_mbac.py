@@ -83,55 +83,6 @@ def test_transition_mean_steps_with_the_mean_while_the_actor_still_samples():
     torch.testing.assert_close(roll(True, 3)["next", "z"], roll(False, 3)["next", "z"])
 
 
-def test_transition_noise_scales_the_draws_spread_and_zero_is_the_mean():
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    wm = world_model()
-    env = LatentImaginationEnv(wm, make_reward_module(4, 1))
-    actor = make_actor(4, env.action_spec)
-    start = TensorDict(z=torch.randn(4000, 4), batch_size=[4000])
-
-    def roll(fast, noise):
-        env.transition_noise = noise
-        torch.manual_seed(0)
-        with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
-            if fast:
-                return env.fast_rollout(2, actor, start.clone())
-            return env.rollout(2, policy=actor, auto_reset=False, tensordict=env.reset(start))
-
-    def spread(td):  # the standardised deviation from the transition's mean: its std
-        loc, scale = wm.latent_transition(td["z"], td["action"])
-        return float(((td["next", "z"] - loc) / scale).std())
-
-    assert env.transition_noise == 1.0
-    assert spread(roll(True, 1.0)) == pytest.approx(1.0, abs=0.03)
-    for fast in (True, False):
-        assert spread(roll(fast, 0.3)) == pytest.approx(0.3, abs=0.01)
-        assert spread(roll(fast, 0.0)) < 1e-5
-    torch.testing.assert_close(roll(True, 0.3)["next", "z"], roll(False, 0.3)["next", "z"])
-    with pytest.raises(ValueError, match="transition_noise"):
-        env.transition_noise = -0.1
-
-
-def test_imagine_noise_is_checked_and_reaches_the_imagined_env(tmp_path):
-    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
-    from mbac_dssm.agents.presets import mbac_defaults, with_preset
-    from mbac_dssm.cli import ConfigError
-
-    def config(**kw):
-        return with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
-                           out=str(tmp_path / "run"), seed=0, traj_len=20, seq_len=16,
-                           init_steps=20, device="cpu", **kw)
-
-    with pytest.raises(ConfigError, match="--imagine-noise 0.5 .*--imagine-transition mean"):
-        config(imagine_noise=0.5, imagine_transition="mean").validate()
-    with pytest.raises(ConfigError, match="--imagine-noise"):
-        config(imagine_noise=-1.0).validate()
-    agent = MBACAgent(config(imagine_noise=0.25))
-    agent.close()
-    assert agent.imagined.transition_noise == 0.25 and not agent.imagined.transition_mean
-
-
 def test_lambda_returns_match_the_closed_form_for_constant_reward_and_value():
     wm = world_model()
     reward = TensorDictModule(_Const(1.0), in_keys=["z", "action"], out_keys=["reward"])
@@ -184,7 +135,7 @@ def test_online_filter_gives_the_training_filters_posterior_while_acting(name):
 
 
 def _mbac_args(out, env_steps):
-    return [sys.executable, str(ROOT / "recipes" / "pixel_pendulum_mbac.py"), "--env",
+    return [sys.executable, str(ROOT / "recipes" / "train_mbac.py"), "--env",
             "pendulum-pixels", "--out", str(out), "--env-steps", str(env_steps),
             "--init-steps", "40", "--warmup-updates", "4", "--traj-len", "20",
             "--collect-every", "3", "--eval-every", "160", "--eval-episodes", "1",
@@ -349,7 +300,7 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.agents.transfer import transfer_alignment
     from mbac_dssm.cli import ConfigError
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     def config(**values):
         return with_preset(mbac.Config, mbac_defaults, **values)
@@ -366,7 +317,7 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
                                agent_from=donor_path, agent_from_reward=True,
                                out=str(tmp_path / "bu"), **tiny))
     assert summary["method"] == "bu" and summary["env"] == "pendulum-pixels-heavy"
-    assert summary["reward_from"] == donor_path and not summary["reward_frozen"]
+    assert summary["reward_from"] == donor_path
     ckpt = load_checkpoint(tmp_path / "bu" / "checkpoint.pt")
     assert "curriculum" in ckpt["model_trainer"]
 
@@ -378,19 +329,19 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
                    if k.startswith(part))
 
     assert moved("bu", "reward_model.") > 1e-5  # loaded, then trained on this run's replay
-    # --reward-from: the donor's reward model alone, kept fixed; the actor starts fresh
+    # --reward-from: the donor's reward model alone; the actor starts fresh
     summary = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
-                               reward_from=donor_path, freeze_reward=True,
-                               out=str(tmp_path / "frozen-reward"), **tiny))
-    assert summary["reward_frozen"] and summary["agent_from"] is None
-    assert moved("frozen-reward", "reward_model.") == 0.0 < moved("frozen-reward", "actor.")
+                               reward_from=donor_path, out=str(tmp_path / "donor-reward"),
+                               seed=1, **tiny))  # another seed: another initial actor
+    assert summary["reward_from"] == donor_path and summary["agent_from"] is None
+    fresh = load_checkpoint(tmp_path / "donor-reward" / "checkpoint.pt")["agent"]
+    given = load_checkpoint(donor_path)["agent"]
+    assert max(float((fresh[k] - v).abs().max()) for k, v in given.items()
+               if k.startswith("actor.")) > 0.01  # not the donor's actor
     with pytest.raises(ConfigError, match="needs --init-from"):
         mbac.main(config(env="pendulum-pixels", method="pt", out=str(tmp_path / "x"), **tiny))
     with pytest.raises(ValueError, match="pixel model with no state base"):
         transfer_alignment(tmp_path / "bu" / "checkpoint.pt", donor_path)
-    with pytest.raises(ConfigError, match="--freeze-reward keeps a loaded reward model"):
-        mbac.main(config(env="pendulum-pixels", freeze_reward=True, out=str(tmp_path / "x"),
-                         **tiny))
     with pytest.raises(ConfigError, match="give one"):
         mbac.main(config(env="pendulum-pixels", agent_from=donor_path, agent_from_reward=True,
                          reward_from=donor_path, out=str(tmp_path / "x"), **tiny))
@@ -415,7 +366,7 @@ def test_freeze_keeps_those_parts_of_the_base_psi_through_model_and_actor_critic
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.agents.transfer import psi_state, world_model_of
     from mbac_dssm.cli import ConfigError
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     _tiny_state_base(tmp_path)
     base_path = tmp_path / "base" / "checkpoint.pt"
@@ -742,34 +693,6 @@ def test_curriculum_refuses_stage_flags_it_sets_itself_before_any_stage_runs(tmp
     assert not out.exists()
 
 
-def test_expl_epsilon_replaces_that_share_of_collected_actions_with_uniform_kicks(tmp_path):
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
-    from mbac_dssm.agents.presets import mbac_defaults, with_preset
-
-    shares = {}
-    for eps in (0.0, 0.5):
-        cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
-                          out=str(tmp_path / f"e{eps}"), seed=0, traj_len=20, init_steps=20,
-                          expl_noise=0.0, expl_epsilon=eps, device="cpu")
-        agent = MBACAgent(cfg)
-        last = [m for m in agent.agent.actor.modules() if isinstance(m, nn.Linear)][-1]
-        with torch.no_grad():  # an actor that always pushes: loc +3 (tanh 0.995), scale 0.01
-            last.weight.zero_()
-            last.bias.copy_(torch.tensor([3.0, -20.0]))
-        torch.manual_seed(0)
-        with set_exploration_type(ExplorationType.RANDOM):
-            td = agent.acting_env.rollout(400, policy=agent.explore_policy)
-        agent.close()
-        action = td["action"].squeeze(-1)
-        shares[eps] = float((action < 0.9).float().mean())  # kicks: uniform on [-1, 1]
-        # the filter's next step fuses with the action taken (the kicked one)
-        torch.testing.assert_close(td["next", "filter_u_prev"], td["action"])
-    assert shares[0.0] == 0.0
-    assert 0.5 * 0.95 - 0.1 < shares[0.5] < 0.5 * 0.95 + 0.1  # P(kick) · P(uniform < 0.9)
-
-
 def test_imagination_starts_draw_the_reward_share_from_rewarded_steps_only():
     from mbac_dssm.agents.mbac import imagination_starts
 
@@ -836,7 +759,7 @@ def test_stop_return_ends_the_run_only_on_an_evaluation_of_final_episodes_that_r
 
 def test_a_binding_minutes_cap_is_said_in_the_summary_and_a_budget_run_says_it_was_not(tmp_path):
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     tiny = dict(env="pendulum-state", preset="cpu", init_steps=40, warmup_updates=2,
                 traj_len=20, collect_every=2, eval_every=10_000, eval_episodes=1,

@@ -100,7 +100,7 @@ def test_the_recipe_with_two_workers_keeps_updates_per_collected_decision(tmp_pa
 
 
 def test_collect_workers_below_one_are_refused(tmp_path, capsys):
-    from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+    from mbac_dssm.recipes import train_mbac as mbac
 
     with pytest.raises(SystemExit) as stop:
         mbac.cli(argv=["--env", "pendulum-state", "--out", str(tmp_path / "run"),

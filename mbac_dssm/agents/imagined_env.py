@@ -36,7 +36,7 @@ class LatentImaginationEnv(ModelBasedEnvBase):
     The next latent follows the exploration type (``set_exploration_type``): a reparameterised
     draw under ``RANDOM``, the transition's mean under ``DETERMINISTIC`` (and ``MODE``,
     ``MEAN``), ``default_interaction_type`` when none is set; always the mean with
-    :attr:`transition_mean`; the draws' spread scaled by :attr:`transition_noise`.
+    :attr:`transition_mean`.
 
     Keys: observation and state ``latent_key`` ``[d_z]``; ``"action"`` ``[d_u]`` in ``[-1, 1]``;
     the reward model's out key (``"reward"``) ``[1]``: ``r(z_t, u_t)``, the reward of the step
@@ -92,19 +92,6 @@ class LatentImaginationEnv(ModelBasedEnvBase):
     @transition_mean.setter
     def transition_mean(self, value: bool) -> None:
         self.transition.module.mean_only = bool(value)
-
-    @property
-    def transition_noise(self) -> float:
-        """The spread of the transition's draws as a multiple of its own (default 1; 0 steps
-        with the mean under every exploration type, as :attr:`transition_mean` does): a
-        tempered transition, between the thesis' draw and its mean."""
-        return self.transition.module.noise_scale
-
-    @transition_noise.setter
-    def transition_noise(self, value: float) -> None:
-        if not value >= 0:
-            raise ValueError(f"transition_noise must be >= 0, got {value}")
-        self.transition.module.noise_scale = float(value)
 
     @property
     def reward(self) -> TensorDictModule:
@@ -186,8 +173,7 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
         face = self.transition.module
         imagined = face.world_model.imagine(start.get(self.latent_key), action, max_steps,
-                                            sample_next=face.samples(),
-                                            noise_scale=face.noise_scale)
+                                            sample_next=face.samples())
         step_dim = start.batch_dims
         batch = (*start.batch_size, int(max_steps))
         root = {key: torch.stack([v[key] for v in written], dim=step_dim) for key in written[0]}

@@ -41,11 +41,11 @@ from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_r
 from mbac_dssm.agents.imagined_env import LatentImaginationEnv
 from mbac_dssm.agents.online_filter import acting_env, acting_policy
 from mbac_dssm.agents.presets import resolve_machine
-from mbac_dssm.agents.world_model_training import (NonFiniteLossError,
+from mbac_dssm.agents.world_model_training import (LOGGING_FLAGS, NonFiniteLossError,
                                                    WorldModelTrainingConfig,
                                                    build_world_model_training,
                                                    transfer_payload_of)
-from mbac_dssm.cli import ConfigError, config_from_dict
+from mbac_dssm.cli import ConfigError, Groups, config_from_dict, merge_groups
 from mbac_dssm.data import (DataError, dump_replay, episode_to_steps, load_replay,
                             make_replay_buffer, obs_key_for, replay_loader)
 from mbac_dssm.envs import get_task, make_env, make_parallel_env, standard_episode_steps
@@ -78,11 +78,6 @@ class MBACConfig(WorldModelTrainingConfig):
     reward_from: str | None = None
     """MBAC checkpoint whose reward model r(z, u) alone is loaded (the actor and critic start
     fresh): the base's reward on the same latent coordinates, e.g. with --freeze transition"""
-    freeze_reward: bool = False
-    """keep the loaded reward model (--agent-from-reward or --reward-from) fixed, never trained
-    on this run's replay: DMC's pendulums pay the same function of the angle whatever the body,
-    and with --freeze transition z keeps the base's coordinates, so the base's reward model
-    stays right where this run's replay holds few rewarded steps (off: it keeps training)"""
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
@@ -145,11 +140,6 @@ class MBACConfig(WorldModelTrainingConfig):
     (its mean; the actor still samples): the transition's spread, learnt over all the data, can
     exceed the basin an unstable equilibrium leaves, e.g. the heavy pendulum's ~6° at the top,
     so that no imagined hold lasts and the critic never values one"""
-    imagine_noise: float = 1.0
-    """the spread of the imagined draws as a multiple of the transition's (with
-    --imagine-transition sample): 1 the thesis' draw, between 0 and 1 a tempered transition
-    that keeps some of the model's uncertainty where the mean alone is optimistic (e.g. fast
-    passes through the top that the mean imagines caught)"""
     imagine_reward_share: float = 0.0
     """share of the imagination starts drawn in proportion to the observed reward of the
     replayed step (with replacement; the rest uniform, as before): on a sparse reward the
@@ -164,8 +154,6 @@ class MBACConfig(WorldModelTrainingConfig):
     reward_bound: bool = True
     """squash the reward model into the env's range, [0, action repeat] per decision (DMC
     rewards are in [0, 1] per control step); off: an unbounded regression"""
-    actor_critic_updates: int = 1
-    """actor-critic steps per world-model step (each from its own draw of imagination starts)"""
     overlap_actor_critic: bool = False
     """run each update's actor-critic step in a second process while the main one runs the next
     world-model step: the same algorithm (each step reads the batch and the weights its own
@@ -189,11 +177,6 @@ class MBACConfig(WorldModelTrainingConfig):
     """Polyak rate of the target critic"""
     expl_noise: float = 0.3
     """std of the Gaussian noise added to the sampled action while collecting"""
-    expl_epsilon: float = 0.0
-    """probability per collected decision that the action is replaced by a uniformly random one
-    (TorchRL's EGreedyModule, after the Gaussian noise): kicks uncorrelated with the state, so
-    that the data keep showing what an action does where the policy's own actions follow the
-    state closely (the balanced pole); 0: none (the thesis)"""
     eval_every: int = 8000
     """env steps between evaluations"""
     eval_episodes: int = 3
@@ -208,13 +191,40 @@ class MBACConfig(WorldModelTrainingConfig):
     fisher_batches: int = 4
     """replayed batches for the final Fisher of ψ (what a later transfer from this run uses)"""
 
+    FLAG_GROUPS: ClassVar[Groups] = merge_groups(WorldModelTrainingConfig.FLAG_GROUPS, (
+        ("run and budget", "", ("out", "env_steps", "stop_return", "minutes",
+                                "overlap_actor_critic")),
+        ("transfer and curriculum", "", ("agent_from", "agent_from_reward", "reward_from",
+                                         "fisher_batches")),
+        ("agent", "reward model r(z, u), actor π(u | z), critic V(z), and how they learn "
+         "(§2.4.4, Table B.3)",
+         ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance", "reward_bound",
+          "lr_actor", "lr_critic", "ac_grad_clip", "actor_objective", "actor_loc_bound",
+          "return_norm", "value_bound", "entropy_coef", "target_tau", "gamma", "lmbda")),
+        ("imagination", "the latent rollouts the actor-critic learns in",
+         ("horizon", "imagine_starts", "imagine_transition", "imagine_reward_share")),
+        ("exploration", "what the collected data explore",
+         ("expl_noise", "init_steps", "warmup_reset", "collect_reset")),
+        ("collection", "Algorithm 1's loop: decisions, updates per decision, replay",
+         ("action_repeat", "traj_len", "collect_every", "collect_workers", "warmup_updates",
+          "buffer_size")),
+        ("evaluation", "how the agent is measured (deterministic policy, DMC's start)",
+         ("eval_every", "eval_episodes", "final_episodes")),
+        (*LOGGING_FLAGS[:2], (*LOGGING_FLAGS[2], "log_every", "checkpoint_every")),
+    ))
+    """the flags' sections in ``--help`` and ``--print-config``"""
+
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = (*WorldModelTrainingConfig.ADDED_FIELDS,
                                                "log_every", "collect_workers",
                                                "collect_reset", "actor_objective",
-                                               "actor_loc_bound", "expl_epsilon", "reward_from",
-                                               "freeze_reward", "imagine_reward_share",
-                                               "imagine_transition", "imagine_noise",
+                                               "actor_loc_bound", "reward_from",
+                                               "imagine_reward_share", "imagine_transition",
                                                "stop_return", "overlap_actor_critic")
+    REMOVED_FIELDS: ClassVar[dict[str, object]] = {"imagine_noise": 1.0, "expl_epsilon": 0.0,
+                                                    "freeze_reward": False,
+                                                    "actor_critic_updates": 1}
+    """levers removed since (their measurements are in docs/results.md), with the value the
+    code now always runs: a saved config holding it resumes, any other is refused"""
 
     def __post_init__(self):
         if self.out is None:
@@ -226,9 +236,9 @@ class MBACConfig(WorldModelTrainingConfig):
         r = super().ranges()
         return dict(non_negative=(*r["non_negative"], "minutes", "stop_return", "ac_grad_clip",
                                   "entropy_coef", "expl_noise", "warmup_updates",
-                                  "imagine_starts", "actor_loc_bound", "imagine_noise"),
+                                  "imagine_starts", "actor_loc_bound"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
-                    unit=(*r["unit"], "lmbda", "expl_epsilon", "imagine_reward_share"),
+                    unit=(*r["unit"], "lmbda", "imagine_reward_share"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
 
     def validate(self) -> None:
@@ -256,22 +266,12 @@ class MBACConfig(WorldModelTrainingConfig):
         for flag, path in (("--agent-from", self.agent_from), ("--reward-from", self.reward_from)):
             if path and not Path(path).is_file():
                 raise ConfigError(f"{flag} {path}: no such checkpoint")
-        if self.imagine_noise != 1 and self.imagine_transition == "mean":
-            raise ConfigError(f"--imagine-noise {self.imagine_noise} scales the imagined draws, "
-                              "and --imagine-transition mean draws none: give one of them")
-        if self.overlap_actor_critic and self.actor_critic_updates != 1:
-            raise ConfigError(f"--overlap-actor-critic runs one actor-critic step per update, "
-                              f"--actor-critic-updates {self.actor_critic_updates} asks for more")
         if self.agent_from_reward and not self.agent_from:
             raise ConfigError("--agent-from-reward loads the reward model of --agent-from: give "
                               "--agent-from too (or --reward-from for the reward model alone)")
         if self.reward_from and self.agent_from_reward:
             raise ConfigError("--reward-from and --agent-from-reward both name the reward model "
                               "to load: give one")
-        if self.freeze_reward and not (self.reward_from or self.agent_from_reward):
-            raise ConfigError("--freeze-reward keeps a loaded reward model fixed: give "
-                              "--agent-from-reward or --reward-from (a fresh reward model must "
-                              "train)")
 
 
 def imagination_starts(batch: TensorDictBase, n: int, reward_share: float = 0.0,
@@ -321,7 +321,6 @@ def build_actor_critic(cfg: MBACConfig, world_model, agent: LatentAgent
     bootstrap values are clamped into ``[0, r_max / (1 − γ)]`` with ``value_bound``."""
     imagined = LatentImaginationEnv(world_model, agent.reward_model, device=cfg.device)
     imagined.transition_mean = cfg.imagine_transition == "mean"
-    imagined.transition_noise = cfg.imagine_noise
     value_range = (0.0, cfg.action_repeat / (1.0 - cfg.gamma)) if cfg.value_bound else None
     loss = ImaginedActorCriticLoss(agent.actor, agent.critic, imagined, horizon=cfg.horizon,
                                    gamma=cfg.gamma, lmbda=cfg.lmbda,
@@ -361,13 +360,9 @@ class MBACAgent:
         if cfg.reward_from:
             self._load_agent_parts(load_checkpoint(cfg.reward_from), "--reward-from",
                                    ("reward_model.",))
-        # the reward loss stays evaluated when frozen: reward_mse tells how well the loaded model
-        # fits this run's replay
         self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
-        self.agent.reward_model.requires_grad_(not cfg.freeze_reward)
-        reward_groups = [] if cfg.freeze_reward else [
-            {"params": list(self.agent.reward_model.parameters()), "name": "reward",
-             "base_lr": cfg.lr_model, "lr": cfg.lr_model}]
+        reward_groups = [{"params": list(self.agent.reward_model.parameters()), "name": "reward",
+                          "base_lr": cfg.lr_model, "lr": cfg.lr_model}]
         obs_shape = tuple(self.env.observation_spec[self.obs_key].shape)
         wm = build_world_model_training(cfg, obs_shape, action_spec.shape[-1], self.obs_key,
                                         extra_losses=[self.reward_loss],
@@ -380,14 +375,11 @@ class MBACAgent:
         at the first one)"""
         self._worker_rng: torch.Tensor | None = None  # its generator, as the checkpoint left it
         # acting: the filter runs inside the policy, its state inside the TensorDict
-        from torchrl.modules import AdditiveGaussianModule, EGreedyModule
+        from torchrl.modules import AdditiveGaussianModule
 
         noise = [AdditiveGaussianModule(action_spec, sigma_init=cfg.expl_noise,
                                         sigma_end=cfg.expl_noise, annealing_num_steps=1)
                  ] if cfg.expl_noise > 0 else []
-        if cfg.expl_epsilon > 0:
-            noise.append(EGreedyModule(action_spec, eps_init=cfg.expl_epsilon,
-                                       eps_end=cfg.expl_epsilon, annealing_num_steps=1))
         # with collect_workers > 1: worker processes (ParallelEnvs) for collection and evaluation
         self._workers: dict[str, ParallelEnv] = {}
         self.acting_env = acting_env(self._on_model_device(self._collect_env()), self.world_model)
@@ -566,8 +558,7 @@ class MBACAgent:
             logs.update(self.worker.step(starts, imagination_parameters(self.world_model,
                                                                         self.agent)))
         elif train_agent:
-            for _ in range(self.cfg.actor_critic_updates):
-                logs.update(self.ac_trainer.step(self.imagination_starts(batch)))
+            logs.update(self.ac_trainer.step(self.imagination_starts(batch)))
         self.counters["updates"] += 1
         if self.worker is not None and self.cycle_updates >= self.updates_per_cycle:
             logs.update(self.drain())
@@ -841,6 +832,5 @@ def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> 
         "initial_phase_ended_at": int(agent.rewo.switched_at),
         "init_from": cfg.init_from, "agent_from": cfg.agent_from,
         "reward_from": cfg.reward_from or (cfg.agent_from if cfg.agent_from_reward else None),
-        "reward_frozen": cfg.freeze_reward,
         "standard_episode_env_steps": agent.eval_len * cfg.action_repeat,
     }

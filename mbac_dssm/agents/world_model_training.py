@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
-from mbac_dssm.cli import ConfigError, check_device, check_fields
+from mbac_dssm.cli import ConfigError, Groups, check_device, check_fields
 from mbac_dssm.agents.transfer import (check_transferable, load_psi, load_task_parts,
                                      transfer_payload)
 from mbac_dssm.modules.world_model import PSI_MODULES, MultiLevelDVBF, WorldModelConfig
@@ -31,6 +31,11 @@ from mbac_dssm.objectives.elbo import DVBFLoss
 EnvName = Literal["pendulum-state", "pendulum-pixels", "pendulum-pixels-heavy", "cartpole-state",
                   "cartpole-pixels"]
 Method = Literal["scratch", "pt", "bu"]
+
+
+LOGGING_FLAGS = ("logging", "where the run logs and what it shows",
+                 ("logger", "project", "run_name", "progress"))
+"""the logging section every recipe's flags end with (a recipe adds its own logging fields)"""
 
 
 @dataclasses.dataclass
@@ -149,6 +154,26 @@ class WorldModelTrainingConfig:
     """the run's name in the logger (default: the run folder's name)"""
     progress: bool = True
     """show tqdm progress bars"""
+
+    FLAG_GROUPS: ClassVar[Groups] = (
+        ("run and budget", "the task, the method, the seed and the machine",
+         ("env", "method", "init_from", "seed", "preset", "device", "threads")),
+        ("world model", "the multi-level DVBF: sizes, likelihood, batches and optimiser "
+         "(Appendix A.1, Tables B.1-B.3)",
+         ("d_y", "d_z", "k_init", "conv_channels", "vector_hidden", "z_hidden", "y_dec_hidden",
+          "transition_hidden", "init_hidden", "obs_scale", "batch_size", "seq_len", "lr_model",
+          "grad_clip", "conv_precision", "mlp_precision")),
+        ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
+         ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate",
+          "initial_phase_means", "initial_phase_measurement",
+          "initial_phase_measurement_every")),
+        ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
+         "that holds ψ near it (§3.2.1)",
+         ("psi_lr_scale", "new_lr_scale", "freeze", "init_task_parts", "action_gain",
+          "action_gain_fixed", "gamma_bu", "zeta_bu", "nu_bu", "lambda_bu_init")),
+    )
+    """the flags' sections in ``--help`` and ``--print-config`` (a recipe's config adds its own
+    and ends with :data:`LOGGING_FLAGS`'s)"""
 
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
                                                 "initial_phase_measurement", "new_lr_scale",

@@ -331,20 +331,16 @@ class MultiLevelDVBF(nn.Module):
         y_loc, y_scale = self.y_decoder(z)
         return self.x_decoder(sample(y_loc, y_scale) if sample_y else y_loc)
 
-    def transition_step(self, z: torch.Tensor, action: torch.Tensor, *, sample_next: bool = True,
-                        noise_scale: float = 1.0) -> TransitionStep:
-        """One latent step ``z' ~ q_trans(z' | z, u)`` (Eq. 2.11): a draw, or the mean.
-
-        ``noise_scale`` multiplies the draw's spread (``loc + noise_scale * scale * eps``; 1: the
-        transition's own draw); the returned ``scale`` stays the transition's."""
+    def transition_step(self, z: torch.Tensor, action: torch.Tensor, *, sample_next: bool = True
+                        ) -> TransitionStep:
+        """One latent step ``z' ~ q_trans(z' | z, u)`` (Eq. 2.11): a draw, or the mean."""
         loc, scale = self.latent_transition(z, action)
-        if not sample_next or noise_scale == 0:
+        if not sample_next:
             return TransitionStep(loc, loc, scale)
-        return TransitionStep(sample(loc, scale * noise_scale), loc, scale)
+        return TransitionStep(sample(loc, scale), loc, scale)
 
     def imagine(self, z: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
-                horizon: int, *, sample_next: bool = True, noise_scale: float = 1.0
-                ) -> Imagination:
+                horizon: int, *, sample_next: bool = True) -> Imagination:
         """Latent futures under a closed-loop policy: ``u_t = policy(z_t)``, ``z_{t+1} ~
         q_trans(z_{t+1} | z_t, u_t)`` for ``t < horizon`` (thesis §2.4.4, the imagined
         rollouts of Algorithm 1).
@@ -354,7 +350,6 @@ class MultiLevelDVBF(nn.Module):
             policy: maps latents ``[*B, d_z]`` to actions ``[*B, d_u]``.
             horizon: steps H.
             sample_next: draw each next latent (reparameterised) or follow the mean.
-            noise_scale: the draws' spread as a multiple of the transition's (1: its own).
 
         Returns:
             :class:`Imagination` with ``z`` ``[*B, H + 1, d_z]`` and ``action`` ``[*B, H, d_u]``.
@@ -362,7 +357,7 @@ class MultiLevelDVBF(nn.Module):
         zs, actions = [z], []
         for _ in range(int(horizon)):
             u = policy(z)
-            z = self.transition_step(z, u, sample_next=sample_next, noise_scale=noise_scale).z
+            z = self.transition_step(z, u, sample_next=sample_next).z
             zs.append(z), actions.append(u)
         time = z.dim() - 1
         return Imagination(torch.stack(zs, dim=time), torch.stack(actions, dim=time))
@@ -527,9 +522,6 @@ class TransitionFace(nn.Module):
         self.mean_only = False
         """always the mean, whatever the exploration type (a sampled policy beside a noiseless
         transition: ``LatentImaginationEnv.transition_mean``)"""
-        self.noise_scale = 1.0
-        """the draws' spread as a multiple of the transition's (``LatentImaginationEnv.
-        transition_noise``); 1: its own"""
 
     def samples(self) -> bool:
         """Whether a step now draws (``RANDOM``, unless ``mean_only``) or takes the mean."""
@@ -537,8 +529,7 @@ class TransitionFace(nn.Module):
                 is ExplorationType.RANDOM)
 
     def forward(self, z: torch.Tensor, action: torch.Tensor) -> TransitionStep:
-        return self.world_model.transition_step(z, action, sample_next=self.samples(),
-                                                noise_scale=self.noise_scale)
+        return self.world_model.transition_step(z, action, sample_next=self.samples())
 
 
 class _Face(nn.Module):

@@ -3,7 +3,7 @@
     python recipes/compare_mbac.py --base runs/mbac-state/checkpoint.pt --seeds 0 1 2 --jobs 2 \\
         --run-args "--preset cpu --env-steps 48000 --minutes 40" --out runs/compare-mbac
 
-Every (method, seed) is one ``recipes/pixel_pendulum_mbac.py`` run in its own process, all with
+Every (method, seed) is one ``recipes/train_mbac.py`` run in its own process, all with
 the same ``--run-args``, so the methods see the same env-step budget; d_y and d_z come from the
 base checkpoint (scratch too). The runs are one sweep (:mod:`mbac_dssm.recipes.sweep`):
 ``--backend local`` runs ``--jobs`` of them at a time on this machine (each with ``--threads``
@@ -43,7 +43,7 @@ from mbac_dssm.objectives import METHODS
 from mbac_dssm.recipes.command import plain_command
 from mbac_dssm.recipes.sweep import Run, SweepConfig, check_backend, run_sweep
 
-RECIPE = [sys.executable, "-m", "mbac_dssm.recipes.pixel_pendulum_mbac"]
+RECIPE = [sys.executable, "-m", "mbac_dssm.recipes.train_mbac"]
 """how every run is launched (its own process)"""
 
 

@@ -14,7 +14,7 @@ pendulum (``--system pendulum``, the main job) or the cart-pole (``--system cart
    agent's, so the state agent's actor, critic and reward model act on it from the start
    (docs/results.md, "One latent space: why the pixel stage freezes the transition").
 
-Both stages are :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` runs in ``<out>/state`` and
+Both stages are :mod:`mbac_dssm.recipes.train_mbac` runs in ``<out>/state`` and
 ``<out>/pixels``, logged as the runs ``<name>-state`` and ``<name>-pixels`` (``<name>``: a
 ``--run-name`` in ``--stage-args``, else ``<out>``'s folder name). A finished stage (its
 ``summary.json``) is reused and a killed one resumed when the command is repeated::
@@ -38,13 +38,14 @@ import dataclasses
 import json
 import shlex
 from pathlib import Path
-from typing import Literal
+from typing import ClassVar, Literal
 
 from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.presets import mbac_defaults, with_preset
 from mbac_dssm.agents.transfer import transfer_alignment
-from mbac_dssm.cli import ConfigError, check_fields, error_boundary, given_flags, parse_config
-from mbac_dssm.recipes import pixel_pendulum_mbac as mbac
+from mbac_dssm.cli import (ConfigError, Groups, check_fields, error_boundary, given_flags,
+                           parse_config)
+from mbac_dssm.recipes import train_mbac as mbac
 from mbac_dssm.recipes.command import RUN_ERRORS
 
 
@@ -89,7 +90,7 @@ class Config:
     prediction leaves the fresh frame encoder a few per cent of the fused latent"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
-    pixel_pendulum_mbac.py flags)"""
+    train_mbac.py flags)"""
     pixel_args: str = ""
     """further MBAC flags for the pixel stage alone, after --stage-args, e.g. "--collect-every
     60" (fewer updates per decision, so that 100k pixel env steps fit into --pixel-minutes 60)"""
@@ -97,6 +98,17 @@ class Config:
     """CPU threads for torch (default: torch's choice, the machine's cores)"""
     progress: bool = True
     """show tqdm progress bars"""
+
+    FLAG_GROUPS: ClassVar[Groups] = (
+        ("run", "what runs, where", ("out", "system", "seed", "preset", "threads", "progress")),
+        ("state base", "stage 1: MBAC on the system's raw state",
+         ("state_env_steps", "state_stop_return", "state_minutes")),
+        ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
+         ("method", "agent_from_base", "pixel_env_steps", "pixel_minutes", "freeze",
+          "initial_phase_means", "initial_phase_measurement")),
+        ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
+    )
+    """the flags' sections in ``--help`` and ``--print-config``"""
 
 
 def stage(folder: Path, **values) -> dict:

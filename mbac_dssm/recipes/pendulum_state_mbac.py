@@ -1,12 +1,12 @@
 """Model-based actor-critic on the raw-state pendulum (angles, no velocity): the base task.
 
-The same loop as :mod:`mbac_dssm.recipes.pixel_pendulum_mbac` (Algorithm 1) with
+The same loop as :mod:`mbac_dssm.recipes.train_mbac` (Algorithm 1) with
 ``--env pendulum-state`` as the default. Its checkpoint carries the trained agent (for
 ``--agent-from``, the -Agent runs of Figure 5.9) and ψ* with the Fisher (for ``--init-from``
 with ``--method pt|bu``)::
 
     python recipes/pendulum_state_mbac.py --out runs/mbac-state
-    python recipes/pixel_pendulum_mbac.py --method bu --init-from runs/mbac-state/checkpoint.pt
+    python recipes/train_mbac.py --method bu --init-from runs/mbac-state/checkpoint.pt
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import dataclasses
 
 from mbac_dssm.agents.mbac import MBACConfig
 from mbac_dssm.agents.world_model_training import EnvName
-from mbac_dssm.recipes import pixel_pendulum_mbac
+from mbac_dssm.recipes import train_mbac
 
 
 @dataclasses.dataclass
@@ -24,7 +24,7 @@ class Config(MBACConfig):
 
 
 def cli(argv=None) -> dict:
-    return pixel_pendulum_mbac.cli(Config, argv, description=__doc__)
+    return train_mbac.cli(Config, argv, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import torch
 from tqdm.auto import tqdm
@@ -26,10 +27,11 @@ from mbac_dssm.agents.checkpoint import (CheckpointError, claim_run_folder, glob
                                          load_checkpoint, require_keys, save_checkpoint,
                                          set_global_rng_state)
 from mbac_dssm.agents.presets import resolve_machine, sequence_model_defaults
-from mbac_dssm.agents.world_model_training import (EnvName, WorldModelTrainingConfig,
+from mbac_dssm.agents.world_model_training import (LOGGING_FLAGS, EnvName,
+                                                   WorldModelTrainingConfig,
                                                    build_world_model_training,
                                                    transfer_payload_of)
-from mbac_dssm.cli import ConfigError, config_from_dict
+from mbac_dssm.cli import ConfigError, Groups, config_from_dict, merge_groups
 from mbac_dssm.data import SequenceDataset, collect_dataset
 from mbac_dssm.evaluation.plots import plot_curves
 from mbac_dssm.evaluation.report import heldout_elbo, sequence_model_report
@@ -65,6 +67,14 @@ class Config(WorldModelTrainingConfig):
     """updates between validations (held-out NLL / KL, MSE-30) and checkpoints"""
     fisher_batches: int = 8
     """batches of training windows for the final diagonal Fisher of ψ"""
+
+    FLAG_GROUPS: ClassVar[Groups] = merge_groups(WorldModelTrainingConfig.FLAG_GROUPS, (
+        ("run and budget", "", ("out", "updates", "minutes")),
+        ("data", "the random-action dataset of §4.1.2", ("data", "episodes", "steps")),
+        ("transfer and curriculum", "", ("fisher_batches",)),
+        (*LOGGING_FLAGS[:2], (*LOGGING_FLAGS[2], "log_every", "val_every")),
+    ))
+    """the flags' sections in ``--help`` and ``--print-config``"""
 
     def __post_init__(self):
         if self.out is None:
