@@ -158,9 +158,6 @@ def main(cfg: Config) -> dict:
                                                  "initial_phase_means": cfg.initial_phase_means,
                                                  "initial_phase_measurement":
                                                      cfg.initial_phase_measurement,
-                                                 # that reconstruction on every fourth step:
-                                                 # the same expectation, a quarter of its cost
-                                                 "initial_phase_measurement_every": 4,
                                                  **common, **pixel_only})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
