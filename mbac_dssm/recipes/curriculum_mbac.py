@@ -66,8 +66,9 @@ class Config:
     """start the pixel agent's actor, critic and reward model from the state agent's (they act
     on the same latent space: ψ is shared and held near ψ*); off: only ψ transfers (the thesis'
     MBAC-DVBF-BU)"""
-    state_env_steps: int = 100_000
-    """env-step budget of the state base"""
+    state_env_steps: int = 150_000
+    """env-step budget of the state base: a cap for the draws that balance late (the stage
+    normally ends at --state-stop-return)"""
     state_stop_return: float = 750.0
     """the state base ends before its budget once it has learnt the swing-up: an evaluation
     (and its 10-episode check) reaching this return (--stop-return; 0: the whole budget)"""
