@@ -34,7 +34,8 @@ def assert_same_log(got: dict, want: dict) -> None:
     """The same files, each with strictly increasing steps, the same steps and (except wall
     time) the same values. The ETA is a clock reading too, logged where its costs are known
     (a resumed run measures them anew): only its order is compared."""
-    assert sorted(got) == sorted(want)
+    timeless = lambda names: sorted(n for n in names if not n.endswith("eta_s.csv"))  # noqa: E731
+    assert timeless(got) == timeless(want)  # an ETA row needs costs timed first: maybe none
     for name, rows in got.items():
         steps = [s for s, _ in rows]
         assert steps == sorted(set(steps)), f"{name} repeats or reorders steps: {steps}"
