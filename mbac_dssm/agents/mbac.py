@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 import json
 import shutil
 import time
@@ -29,7 +30,7 @@ from typing import ClassVar, Literal
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import DeviceCastTransform, ParallelEnv, TransformedEnv
+from torchrl.envs import DeviceCastTransform, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
 
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
@@ -48,7 +49,8 @@ from mbac_dssm.agents.world_model_training import (LOGGING_FLAGS, NonFiniteLossE
 from mbac_dssm.cli import ConfigError, Groups, config_from_dict, merge_groups
 from mbac_dssm.data import (DataError, dump_replay, episode_to_steps, load_replay,
                             make_replay_buffer, obs_key_for, replay_loader)
-from mbac_dssm.envs import get_task, make_env, make_parallel_env, standard_episode_steps
+from mbac_dssm.envs import (WORKER_SEED_STRIDE, get_task, make_env, make_parallel_env,
+                            standard_episode_steps)
 from mbac_dssm.envs.policies import UniformRandomPolicy
 from mbac_dssm.evaluation.rollouts import evaluate_policy
 from mbac_dssm.modules.agent import LatentAgent
@@ -339,7 +341,9 @@ class MBACAgent:
     ``replay`` (TorchRL replay buffer on disk) and ``loader`` (its ``[B, T]`` windows),
     ``policy`` / ``explore_policy`` (filter + actor, deterministic / with noise) and
     ``acting_env`` (the real env carrying the filter's state; with ``collect_workers`` N, a
-    ParallelEnv of N, and ``eval_envs`` N evaluation envs beside the one ``eval_env``).
+    ParallelEnv of N), ``eval_envs`` (the evaluation envs that play an evaluation's episodes at
+    once: ``eval_episodes`` in this process, or the N workers) and ``eval_env`` (one, for the
+    rollout video).
     """
 
     def __init__(self, cfg: MBACConfig):
@@ -388,9 +392,9 @@ class MBACAgent:
         self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
         self.eval_env = acting_env(self._on_model_device(
             self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)
-        self.eval_envs = self.eval_env if cfg.collect_workers == 1 else acting_env(
-            self._on_model_device(self._make_workers("eval", cfg.seed + 1000, self.eval_len)),
-            self.world_model)
+        self.eval_envs = acting_env(self._on_model_device(
+            self._eval_batch() if cfg.collect_workers == 1 else
+            self._make_workers("eval", cfg.seed + 1000, self.eval_len)), self.world_model)
         self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
         self.replay = make_replay_buffer(self._scratch(), cfg.buffer_size, cfg.seq_len)
         self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
@@ -413,6 +417,16 @@ class MBACAgent:
             return self.env
         return self._make_workers("collect", self.cfg.seed, self.cfg.traj_len,
                                   reset_mode=self.cfg.collect_reset)
+
+    def _eval_batch(self) -> SerialEnv:
+        """``eval_episodes`` evaluation envs in this process, one TorchRL SerialEnv (env i
+        seeded ``seed + 1000 + i * WORKER_SEED_STRIDE``): an evaluation plays them at once, so
+        the filter and the actor run once per step for all of its episodes, not once per
+        episode; the simulators are cheap beside them. ``eval_env`` (env 0's seed) stays for
+        the rollout video and the diagnostics."""
+        makers = [functools.partial(self._make_env, self.cfg.seed + 1000 + i * WORKER_SEED_STRIDE,
+                                    self.eval_len) for i in range(self.cfg.eval_episodes)]
+        return SerialEnv(len(makers), makers)
 
     def _make_workers(self, name: str, seed: int, steps: int, **variant) -> ParallelEnv:
         """``collect_workers`` envs as one TorchRL ParallelEnv, worker i seeded
@@ -637,9 +651,10 @@ class MBACAgent:
 
     def evaluate(self, episodes: int | None = None) -> dict:
         """Deterministic episodes from DMC's start: the training length and the standard
-        1000-control-step episode (``collect_workers`` of them at once). The row, appended to
-        ``evals``, names its ``episodes``: the final evaluation (``final_episodes``) of a run
-        stopped by its cap and later resumed sits among the periodic ones (``eval_episodes``)."""
+        1000-control-step episode (all of ``eval_envs`` at once, as many rounds as the episodes
+        need). The row, appended to ``evals``, names its ``episodes``: the final evaluation
+        (``final_episodes``) of a run stopped by its cap and later resumed sits among the
+        periodic ones (``eval_episodes``)."""
         cfg = self.cfg
         episodes = episodes or cfg.eval_episodes
         self._start_workers("eval")
@@ -679,8 +694,21 @@ class MBACAgent:
             while not hasattr(env, "sim"):
                 env = env.base_env
             return env.sim
-        return {"env": sim(self.env), "warmup_env": sim(self.warmup_env),
+        sims = {"env": sim(self.env), "warmup_env": sim(self.warmup_env),
                 "eval_env": sim(self.eval_env)}
+        batch = self._eval_serial()
+        if batch is not None:
+            if batch.is_closed:  # started here, not at its first reset: its RNGs can be set
+                batch.start()
+            sims.update({f"eval_batch{i}": sim(env) for i, env in enumerate(batch._envs)})
+        return sims
+
+    def _eval_serial(self) -> SerialEnv | None:
+        """The SerialEnv of :meth:`_eval_batch` inside ``eval_envs`` (None with workers)."""
+        env = self.eval_envs
+        while not isinstance(env, (SerialEnv, ParallelEnv)):
+            env = env.base_env
+        return env if isinstance(env, SerialEnv) else None
 
     def _start_rngs(self) -> dict:
         """The envs' start-state RNGs: the simulators' here and, with ``collect_workers`` > 1,
@@ -706,7 +734,8 @@ class MBACAgent:
             if f"{name}_worker0" in state["envs"]:
                 self._start_workers(name)
         for k, rng in self._start_rngs().items():
-            set_numpy_rng_state(rng, state["envs"][k])
+            if k in state["envs"] or not k.startswith("eval_batch"):  # older runs: one eval env
+                set_numpy_rng_state(rng, state["envs"][k])
         self.random_policy.generator.set_state(state["random_policy"])
 
     def state_dict(self) -> dict:

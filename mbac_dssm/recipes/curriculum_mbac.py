@@ -12,7 +12,8 @@ pendulum (``--system pendulum``, the main job) or the cart-pole (``--system cart
    phase reconstructs through the means, and through the measurement q_meas(z | y) alone as
    well (``--initial-phase-measurement``): the pixel agent's latent space is then the state
    agent's, so the state agent's actor, critic and reward model act on it from the start
-   (docs/results.md, "One latent space: why the pixel stage freezes the transition").
+   (docs/results.md, "One latent space: why the pixel stage freezes the transition"). It ends
+   once it has learnt the swing-up (``--pixel-stop-return``) or at its env-step budget.
 
 Both stages are :mod:`mbac_dssm.recipes.train_mbac` runs in ``<out>/state`` and
 ``<out>/pixels``, logged as the runs ``<name>-state`` and ``<name>-pixels`` (``<name>``: a
@@ -78,6 +79,12 @@ class Config:
     pixel_env_steps: int = 22_000
     """env-step budget of the pixel agent (what the carried-over agent needs to balance:
     docs/results.md, "The main job")"""
+    pixel_stop_return: float = 800.0
+    """the pixel agent ends before its budget once it has learnt the swing-up: an evaluation
+    (and its 10-episode check) reaching this return (0: the whole budget)"""
+    pixel_eval_every: int = 2000
+    """pixel env steps between the pixel agent's evaluations (each one a chance to end at
+    --pixel-stop-return)"""
     pixel_minutes: float = 0.0
     """safety cap on the pixel agent's wall-clock minutes (0: none)"""
     freeze: tuple[str, ...] = ("transition",)
@@ -105,7 +112,8 @@ class Config:
         ("state base", "stage 1: MBAC on the system's raw state",
          ("state_env_steps", "state_stop_return", "state_minutes")),
         ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
-         ("method", "agent_from_base", "pixel_env_steps", "pixel_minutes", "freeze",
+         ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
+          "pixel_eval_every", "pixel_minutes", "freeze",
           "initial_phase_means", "initial_phase_measurement")),
         ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
     )
@@ -140,7 +148,8 @@ def main(cfg: Config) -> dict:
     out = Path(cfg.out)
     common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress,
                   **stage_flags(cfg.stage_args, "--stage-args"))
-    pixel_only = stage_flags(cfg.pixel_args, "--pixel-args", (*OWN_FIELDS, "run_name"))
+    pixel_only = stage_flags(cfg.pixel_args, "--pixel-args", (*OWN_FIELDS, "run_name",
+                                                               "eval_every"))
     name = common.pop("run_name", None) or out.name  # the stages log as <name>-state, -pixels
     # 1. the base task: the system's raw state (angles, no velocities)
     state = stage(out / "state", env=f"{cfg.system}-state", env_steps=cfg.state_env_steps,
@@ -155,11 +164,10 @@ def main(cfg: Config) -> dict:
                    agent_from=base if cfg.agent_from_base else None,
                    agent_from_reward=cfg.agent_from_base,
                    env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes,
-                   run_name=f"{name}-pixels", **{"freeze": tuple(cfg.freeze),
-                                                 "initial_phase_means": cfg.initial_phase_means,
-                                                 "initial_phase_measurement":
-                                                     cfg.initial_phase_measurement,
-                                                 **common, **pixel_only})
+                   stop_return=cfg.pixel_stop_return, run_name=f"{name}-pixels",
+                   **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
+                      "initial_phase_measurement": cfg.initial_phase_measurement,
+                      **common, "eval_every": cfg.pixel_eval_every, **pixel_only})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
         "random_return": pixels["random_return"], "state_base_return": state["eval_return"],
@@ -183,7 +191,7 @@ def cli(argv=None) -> dict:
     with error_boundary(*RUN_ERRORS):
         cfg = parse_config(Config, argv, description=__doc__)
         check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
-                                        "pixel_minutes"))
+                                        "pixel_stop_return", "pixel_minutes"))
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))
