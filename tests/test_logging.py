@@ -167,7 +167,10 @@ def test_runs_saved_before_the_logging_fields_resume_with_their_defaults():
 
 def test_runs_saved_with_a_removed_lever_resume_where_it_was_off_and_are_refused_where_on():
     saved = {**dataclasses.asdict(MBACConfig(out="runs/old")), "imagine_noise": 1.0,
-             "expl_epsilon": 0.0, "freeze_reward": False, "actor_critic_updates": 1}
+             "expl_epsilon": 0.0, "freeze_reward": False, "actor_critic_updates": 1,
+             "initial_phase_measurement_every": 1}
     assert config_from_dict(MBACConfig, saved).out == "runs/old"
     with pytest.raises(ValueError, match="--expl-epsilon 0.25, which was removed"):
         config_from_dict(MBACConfig, {**saved, "expl_epsilon": 0.25})
+    with pytest.raises(ValueError, match="--initial-phase-measurement-every 4, which was removed"):
+        config_from_dict(MBACConfig, {**saved, "initial_phase_measurement_every": 4})

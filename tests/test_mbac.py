@@ -640,6 +640,9 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert pixel_cfg["initial_phase_measurement"]
     assert not state["config"]["initial_phase_measurement"]  # the pixel stage's only
     assert (state["config"]["collect_every"], pixel_cfg["collect_every"]) == (2, 3)  # --pixel-args
+    # the pixel stage ends at its own confirmed balance, evaluated at its own pace
+    assert (pixel_cfg["stop_return"], pixel_cfg["eval_every"]) == (800.0, 2000)
+    assert state["config"]["eval_every"] == 10000  # --stage-args
     moved = [k for k, v in state["world_model"].items() if k.startswith("transition.")
              and not torch.equal(v, pixels["world_model"][k])]
     assert not moved and any(not torch.equal(v, pixels["world_model"][k])
@@ -679,7 +682,8 @@ def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
 @pytest.mark.parametrize("flag, value", [("--stage-args", "--seed 3"),
                                          ("--stage-args", "--env pendulum-pixels"),
                                          ("--pixel-args", "--minutes 5"),
-                                         ("--pixel-args", "--run-name x")])
+                                         ("--pixel-args", "--run-name x"),
+                                         ("--pixel-args", "--eval-every 500")])
 def test_curriculum_refuses_stage_flags_it_sets_itself_before_any_stage_runs(tmp_path, capsys,
                                                                              flag, value):
     from mbac_dssm.recipes import curriculum_mbac as curriculum
@@ -723,6 +727,40 @@ def test_imagination_starts_draw_the_reward_share_from_rewarded_steps_only():
     unrewarded = batch.clone()
     unrewarded["next", "reward"].zero_()  # nothing rewarded: uniform, without replacement
     assert imagination_starts(unrewarded, 40, 1.0)["z"].unique().numel() == 40
+
+
+def test_an_evaluation_plays_its_episodes_at_once_as_each_env_would_alone(tmp_path):
+    """The evaluation envs step together (one filter and actor call per step for all of them):
+    each episode is the one its env, seeded as :meth:`MBACAgent._eval_batch` says, plays alone
+    with the same policy."""
+    from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.envs import WORKER_SEED_STRIDE
+    from mbac_dssm.evaluation.rollouts import play_episodes
+
+    cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                      out=str(tmp_path / "run"), device="cpu", mlp_precision="float32",
+                      eval_episodes=3, progress=False)
+    agent = MBACAgent(cfg)
+    torch.manual_seed(0)
+    for p in agent.agent.actor.parameters():  # an actor that swings: actions far from zero
+        p.data.normal_(0.0, 0.5)
+    together, = play_episodes(agent.eval_envs, agent.policy, episodes=3, max_steps=60)
+    assert together["observation"].shape[:2] == (3, 60)
+    for i in range(3):
+        alone = acting_env(make_env("pendulum-state", action_repeat=cfg.action_repeat,
+                                    max_steps=agent.eval_len,
+                                    seed=cfg.seed + 1000 + i * WORKER_SEED_STRIDE),
+                           agent.world_model)
+        episode, = play_episodes(alone, agent.policy, episodes=1, max_steps=60)
+        torch.testing.assert_close(together["observation"][i], episode["observation"],
+                                   atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(together["action"][i], episode["action"], atol=1e-4,
+                                   rtol=1e-4)
+        alone.close()
+    assert together["action"].abs().mean() > 0.1  # the episodes differ from a resting pole
+    assert not torch.allclose(together["observation"][0], together["observation"][1])
+    agent.close()
 
 
 def test_stop_return_ends_the_run_only_on_an_evaluation_of_final_episodes_that_reaches_it(

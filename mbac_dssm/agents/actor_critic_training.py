@@ -3,13 +3,18 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
 from mbac_dssm.agents.world_model_training import NonFiniteLossError
 
 
-IMAGINATION_PREFIX = "imagined_env."
-"""the keys of the loss's state that are the imagined env's (world model, reward model)"""
+def imagination_prefixes(loss: LossModule) -> tuple[str, ...]:
+    """The state-dict prefixes of the envs ``loss`` imagines through (its submodules that are
+    TorchRL envs, e.g. ``imagined_env.``: the world model and reward model it rolls, which are
+    not the actor-critic's to save)."""
+    return tuple(f"{name}." for name, child in loss.named_children()
+                 if isinstance(child, EnvBase))
 
 
 class ActorCriticTrainer:
@@ -43,6 +48,7 @@ class ActorCriticTrainer:
         self.grad_clip = float(grad_clip)
         self.target_update = SoftUpdate(loss, tau=target_tau)
         self.updates = 0
+        self.imagination = imagination_prefixes(loss)
 
     def step(self, starts: TensorDictBase) -> dict[str, float]:
         out = self.loss(starts)
@@ -79,16 +85,16 @@ class ActorCriticTrainer:
         saved with their owners, and a copy of them here (e.g. a worker process's, see
         :mod:`~mbac_dssm.agents.actor_critic_worker`) must never overwrite theirs."""
         return {"loss": {k: v for k, v in self.loss.state_dict().items()
-                         if not k.startswith(IMAGINATION_PREFIX)},
+                         if not k.startswith(self.imagination)},
                 "actor_opt": self.actor_opt.state_dict(),
                 "critic_opt": self.critic_opt.state_dict(), "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
         """Load :meth:`state_dict`'s output (a checkpoint's copy of the imagination's models,
         as older versions saved it, is ignored: the world model's own entry loads them)."""
-        own = {k: v for k, v in state["loss"].items() if not k.startswith(IMAGINATION_PREFIX)}
+        own = {k: v for k, v in state["loss"].items() if not k.startswith(self.imagination)}
         missing, unexpected = self.loss.load_state_dict(own, strict=False)
-        wrong = [k for k in missing if not k.startswith(IMAGINATION_PREFIX)] + list(unexpected)
+        wrong = [k for k in missing if not k.startswith(self.imagination)] + list(unexpected)
         if wrong:
             raise RuntimeError(f"actor-critic trainer state does not match the loss: {wrong}")
         self.actor_opt.load_state_dict(state["actor_opt"])

@@ -222,7 +222,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "actor_loc_bound", "reward_from",
                                                "imagine_reward_share", "imagine_transition",
                                                "stop_return", "overlap_actor_critic")
-    REMOVED_FIELDS: ClassVar[dict[str, object]] = {"imagine_noise": 1.0, "expl_epsilon": 0.0,
+    REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
+                                                    "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
                                                     "actor_critic_updates": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the

@@ -411,7 +411,7 @@ class MultiLevelDVBF(nn.Module):
 
     # -- the loss terms -----------------------------------------------------------------------
     def elbo(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
-             measurement_rec: bool = False, measurement_every: int = 1) -> ELBO:
+             measurement_rec: bool = False) -> ELBO:
         """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step, and the
         posterior latents they were computed on.
 
@@ -421,9 +421,7 @@ class MultiLevelDVBF(nn.Module):
         kl_y)`` is a lower bound of ``log p(x_{1:T} | u_{1:T}) / T`` (docs/method.md).
         ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate).
         ``measurement_rec=True`` also reconstructs through the measurement alone, ``x → y →
-        z ~ q_meas(z | y) → ŷ → x̂`` (:attr:`ELBOTerms.rec_meas`; not part of the bound), on
-        every ``measurement_every``-th step of the windows (the mean over those steps: the same
-        expectation for a fraction of the decoder's work).
+        z ~ q_meas(z | y) → ŷ → x̂`` (:attr:`ELBOTerms.rec_meas`; not part of the bound).
         """
         target = self.preprocess(x)  # once: filter's own preprocess is then a no-op
         out = self.filter(target, action, sample_latents=sample_latents)
@@ -431,8 +429,7 @@ class MultiLevelDVBF(nn.Module):
         y_hat = sample(y_hat_loc, y_hat_scale) if sample_latents else y_hat_loc
         x_loc = self.x_decoder(y_hat)
         rec = gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims)
-        rec_meas = (self._measurement_rec(target[:, ::measurement_every],
-                                          out.y[:, ::measurement_every], sample_latents)
+        rec_meas = (self._measurement_rec(target, out.y, sample_latents)
                     if measurement_rec else None)
         kl_y = kl_diag_gaussians(out.y_loc, out.y_scale, y_hat_loc, y_hat_scale)
         kl_z = torch.cat([kl_to_standard_normal(out.z_loc[:, :1], out.z_scale[:, :1]),

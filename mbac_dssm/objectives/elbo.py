@@ -49,7 +49,6 @@ class DVBFLoss(LossModule):
             encoder ~3 % of the latent and its gradient; this term gives it all of it, while the
             shared y-decoder keeps both paths in one coordinate system. REWO's threshold is still
             read on the fused ``rec``; the main phase drops the term.
-        measurement_every: that term on every n-th step of the windows only (1: every step).
 
     Example:
         >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
@@ -80,14 +79,12 @@ class DVBFLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, world_model: MultiLevelDVBF, rewo: REWO, *,
-                 initial_phase_means: bool = False, initial_phase_measurement: bool = False,
-                 measurement_every: int = 1):
+                 initial_phase_means: bool = False, initial_phase_measurement: bool = False):
         super().__init__()
         self.world_model = world_model
         self.rewo = rewo
         self.initial_phase_means = bool(initial_phase_means)
         self.initial_phase_measurement = bool(initial_phase_measurement)
-        self.measurement_every = int(measurement_every)
         if world_model.config.pixels:
             self.set_keys(observation="pixels")
 
@@ -105,8 +102,7 @@ class DVBFLoss(LossModule):
         measurement = self.initial_phase_measurement and initial
         terms, z = self.world_model.elbo(x, u, sample_latents=not (self.initial_phase_means
                                                                    and initial),
-                                         measurement_rec=measurement,
-                                         measurement_every=self.measurement_every)
+                                         measurement_rec=measurement)
         tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
         rec = terms.rec + terms.rec_meas if measurement else terms.rec
