@@ -3,6 +3,7 @@ diagnostic reads a real (tiny) run end to end."""
 import importlib
 
 import pytest
+import torch
 
 from mbac_dssm.diagnostics import NAMES
 from mbac_dssm.diagnostics.__main__ import main
@@ -78,3 +79,39 @@ def test_the_episodes_played_are_the_evaluations_whose_returns_it_reports():
     assert [td.batch_size[0] for td in played] == [60, 60, 60]
     assert returns == report["returns"] and sum(returns) > 0
     assert len({float(td["physics_state"][0, 0]) for td in played}) == 3  # three starts
+
+
+def test_a_linear_probe_reads_what_z_holds_linearly_and_nothing_from_noise():
+    """linear_probe_r2 against known z: angles enter as (cos, sin), so a z holding them and the
+    velocity scores R² 1 on held-out data; a z of noise scores about 0."""
+    from mbac_dssm.evaluation.metrics import linear_probe_r2
+
+    g = torch.Generator().manual_seed(0)
+    state = torch.stack([torch.rand(40, 30, generator=g) * 6.28 - 3.14,
+                         torch.randn(40, 30, generator=g)], dim=-1)  # theta, theta_dot
+    names = ["theta", "theta_dot"]
+    mix = torch.randn(3, 5, generator=g)  # any full-rank linear image of what a probe reads
+    z = torch.stack([state[..., 0].cos(), state[..., 0].sin(), state[..., 1]], dim=-1) @ mix
+    exact = linear_probe_r2(z[:20], state[:20], z[20:], state[20:], names)
+    assert exact["angle"] == pytest.approx(1.0, abs=1e-9)
+    assert exact["velocity"] == pytest.approx(1.0, abs=1e-9)
+    noise = torch.randn(40, 30, 5, generator=g)
+    blind = linear_probe_r2(noise[:20], state[:20], noise[20:], state[20:], names, skip=2)
+    assert abs(blind["angle"]) < 0.05 and abs(blind["velocity"]) < 0.05
+
+
+def test_the_latent_probe_reads_the_runs_replay_as_its_trajectories(tiny_run, capsys):
+    """latent_probe on a real run: the replay comes back as the run's whole trajectories in order
+    (each one episode, steps 0..T-1), and a probe R² for each of the task's hidden quantities."""
+    from mbac_dssm.diagnostics.common import resumed_copy
+    from mbac_dssm.diagnostics.latent_probe import latent_probe, replay_trajectories
+
+    with resumed_copy(tiny_run) as agent:
+        data = replay_trajectories(agent)
+        assert data.shape == (len(agent.replay) // 20, 20)
+        assert (data["step"] == torch.arange(20)).all()
+        assert data["episode"][:, 0].tolist() == sorted(set(data["episode"][:, 0].tolist()))
+        r2 = latent_probe(agent, trajectories=4, skip=2)
+    assert set(r2) == {"angle", "velocity"} and all(v <= 1.0 for v in r2.values())
+    main(["latent_probe", str(tiny_run), "--trajectories", "4"])
+    assert "velocity       R² " in capsys.readouterr().out

@@ -8,5 +8,5 @@ measures speed against an alternative is in ``benchmarks/``.)
 """
 
 NAMES = ("action_gain_fit", "critic_values", "fusion_weight", "imagination_support",
-         "policy_bands", "swingup_reference", "transfer_alignment")
+         "latent_probe", "policy_bands", "swingup_reference", "transfer_alignment")
 """the diagnostics, one module of this package each"""

@@ -1,0 +1,73 @@
+"""What a run's world model knows of the hidden state: linear probes of its filtered z on the run's
+own replayed trajectories (the velocities the observations lack, above all).
+
+    python -m mbac_dssm.diagnostics latent_probe runs/cartpole/state --trajectories 200
+
+Reads the run's replay as its checkpoint left it (warm-up and collected trajectories, in the
+order they came), filters the last ``--trajectories`` of them with the run's world model
+(posterior means, every step), fits a least-squares probe z → hidden quantity on every other
+trajectory and prints its R² on the others
+(:func:`mbac_dssm.evaluation.metrics.linear_probe_r2`: angles as cos and sin, positions and
+velocities as they are), leaving out each trajectory's first ``--skip`` steps (the filter's
+start).
+"""
+from __future__ import annotations
+
+from tensordict import TensorDictBase
+
+from mbac_dssm.agents.mbac import MBACAgent
+from mbac_dssm.diagnostics.common import diagnostic_parser, resumed_copy
+from mbac_dssm.envs import get_task
+from mbac_dssm.evaluation.metrics import filtered_latents, linear_probe_r2
+
+
+def replay_trajectories(agent: MBACAgent) -> TensorDictBase:
+    """The replay's trajectories as one ``[N, traj_len]`` TensorDict, oldest first.
+
+    Raises:
+        ValueError: the replay is not whole trajectories of ``traj_len`` steps in order (a
+            buffer that wrapped around, or a run that changed its trajectory length).
+    """
+    length, n = agent.cfg.traj_len, len(agent.replay)
+    if not n or n % length:
+        raise ValueError(f"the replay holds {n} steps, not whole trajectories of {length}")
+    trajectories = agent.replay.storage[:n].reshape(-1, length)
+    episode, step = trajectories["episode"], trajectories["step"]
+    if (episode != episode[:, :1]).any() or (step != step[:1]).any():
+        raise ValueError("the replay's steps are not whole trajectories in order")
+    return trajectories
+
+
+def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5) -> dict[str, float]:
+    """Validation R² of a linear probe from the world model's z to each hidden quantity of the
+    run's task, on the last ``trajectories`` replayed trajectories (fitted on the even ones,
+    scored on the odd ones)."""
+    data = replay_trajectories(agent)[-trajectories:]
+    if data.shape[0] < 2:
+        raise ValueError(f"need at least 2 trajectories in the replay, got {data.shape[0]}")
+    z = filtered_latents(agent.world_model, data, agent.obs_key, device=agent.cfg.device)
+    state = data["physics_state"]
+    names = list(get_task(agent.cfg.env).physics_names)
+    return linear_probe_r2(z[0::2], state[0::2], z[1::2], state[1::2], names, skip=skip)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = diagnostic_parser(__name__, __doc__)
+    parser.add_argument("run", help="an MBAC run folder")
+    parser.add_argument("--trajectories", type=int, default=200,
+                        help="the last N replayed trajectories")
+    parser.add_argument("--skip", type=int, default=5, help="first steps of each left out")
+    args = parser.parse_args(argv)
+    with resumed_copy(args.run) as agent:
+        try:
+            r2 = latent_probe(agent, args.trajectories, args.skip)
+        except ValueError as error:
+            raise SystemExit(f"error: {error}") from None
+        print(f"{args.run}: {agent.cfg.env}, d_z {agent.cfg.d_z}, at {agent.env_steps} env steps "
+              f"(the last {args.trajectories} replayed trajectories, half fitted, half scored)")
+    for name, value in r2.items():
+        print(f"  {name:14s} R² {value:.3f}")
+
+
+if __name__ == "__main__":
+    main()
