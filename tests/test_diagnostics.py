@@ -95,6 +95,13 @@ def test_a_linear_probe_reads_what_z_holds_linearly_and_nothing_from_noise():
     exact = linear_probe_r2(z[:20], state[:20], z[20:], state[20:], names)
     assert exact["angle"] == pytest.approx(1.0, abs=1e-9)
     assert exact["velocity"] == pytest.approx(1.0, abs=1e-9)
+    # a z holding the velocity as a vector turning with the angle: linear R² 1 only that way
+    turning = state[..., 1:] * torch.stack([state[..., 0].cos(), state[..., 0].sin()], dim=-1)
+    circle = torch.cat([state[..., :1].cos(), state[..., :1].sin(), turning], -1)
+    held = linear_probe_r2(circle[:20], state[:20], circle[20:], state[20:], names,
+                           rotating=True)
+    assert held["velocity_rotating"] == pytest.approx(1.0, abs=1e-9)
+    assert held["velocity"] < 0.2
     noise = torch.randn(40, 30, 5, generator=g)
     blind = linear_probe_r2(noise[:20], state[:20], noise[20:], state[20:], names, skip=2)
     assert abs(blind["angle"]) < 0.05 and abs(blind["velocity"]) < 0.05
@@ -112,6 +119,7 @@ def test_the_latent_probe_reads_the_runs_replay_as_its_trajectories(tiny_run, ca
         assert (data["step"] == torch.arange(20)).all()
         assert data["episode"][:, 0].tolist() == sorted(set(data["episode"][:, 0].tolist()))
         r2 = latent_probe(agent, trajectories=4, skip=2)
-    assert set(r2) == {"angle", "velocity"} and all(v <= 1.0 for v in r2.values())
+    assert set(r2) == {"angle", "velocity", "velocity_rotating"}
+    assert all(v <= 1.0 for v in r2.values())
     main(["latent_probe", str(tiny_run), "--trajectories", "4"])
-    assert "velocity       R² " in capsys.readouterr().out
+    assert "velocity               R² " in capsys.readouterr().out

@@ -8,8 +8,9 @@ order they came), filters the last ``--trajectories`` of them with the run's wor
 (posterior means, every step), fits a least-squares probe z → hidden quantity on every other
 trajectory and prints its R² on the others
 (:func:`mbac_dssm.evaluation.metrics.linear_probe_r2`: angles as cos and sin, positions and
-velocities as they are), leaving out each trajectory's first ``--skip`` steps (the filter's
-start).
+velocities as they are, and each angular velocity ω also as the rotating vector ω · (cos, sin) of
+its angle, the way a latent space that puts the angle on a circle can hold it), leaving out each
+trajectory's first ``--skip`` steps (the filter's start).
 """
 from __future__ import annotations
 
@@ -48,7 +49,8 @@ def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5) -> di
     z = filtered_latents(agent.world_model, data, agent.obs_key, device=agent.cfg.device)
     state = data["physics_state"]
     names = list(get_task(agent.cfg.env).physics_names)
-    return linear_probe_r2(z[0::2], state[0::2], z[1::2], state[1::2], names, skip=skip)
+    return linear_probe_r2(z[0::2], state[0::2], z[1::2], state[1::2], names, skip=skip,
+                           rotating=True)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{args.run}: {agent.cfg.env}, d_z {agent.cfg.d_z}, at {agent.env_steps} env steps "
               f"(the last {args.trajectories} replayed trajectories, half fitted, half scored)")
     for name, value in r2.items():
-        print(f"  {name:14s} R² {value:.3f}")
+        print(f"  {name:22s} R² {value:.3f}")
 
 
 if __name__ == "__main__":

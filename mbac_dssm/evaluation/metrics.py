@@ -63,20 +63,31 @@ def filtered_latents(world_model: MultiLevelDVBF, episodes: TensorDictBase, obs_
     return torch.cat(out)
 
 
-def probe_targets(physics_state: torch.Tensor, physics_names: list[str]) -> dict[str, torch.Tensor]:
+def probe_targets(physics_state: torch.Tensor, physics_names: list[str], *,
+                  rotating: bool = False) -> dict[str, torch.Tensor]:
     """The hidden quantities a probe should read from z, as ``{name: [..., k]}``.
 
     Angles enter as ``(cos, sin)`` (a linear map cannot unwrap an angle); velocities as is.
     Pendulum: ``angle``, ``velocity``. Cart-pole: ``cart_position``, ``pole_angle``,
-    ``cart_velocity``, ``pole_velocity``.
+    ``cart_velocity``, ``pole_velocity``. With ``rotating``, also each angular velocity ω as
+    the rotating vector ``ω · (cos, sin)`` of its angle (``velocity_rotating``,
+    ``pole_velocity_rotating``): a latent space that embeds the angle on a circle may hold the
+    velocity that way, which no linear map turns back into ω.
     """
     s = physics_state.float()
     col = {n: s[..., i] for i, n in enumerate(physics_names)}
     angle = lambda a: torch.stack([a.cos(), a.sin()], dim=-1)  # noqa: E731
     if "theta" in col:
-        return {"angle": angle(col["theta"]), "velocity": col["theta_dot"][..., None]}
-    return {"cart_position": col["cart_pos"][..., None], "pole_angle": angle(col["phi"]),
-            "cart_velocity": col["cart_vel"][..., None], "pole_velocity": col["phi_dot"][..., None]}
+        out = {"angle": angle(col["theta"]), "velocity": col["theta_dot"][..., None]}
+        spin = {"velocity_rotating": ("theta", "theta_dot")}
+    else:
+        out = {"cart_position": col["cart_pos"][..., None], "pole_angle": angle(col["phi"]),
+               "cart_velocity": col["cart_vel"][..., None],
+               "pole_velocity": col["phi_dot"][..., None]}
+        spin = {"pole_velocity_rotating": ("phi", "phi_dot")}
+    if rotating:
+        out.update({k: col[w][..., None] * angle(col[a]) for k, (a, w) in spin.items()})
+    return out
 
 
 def fit_linear_probe(z: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -94,8 +105,8 @@ def r2_score(pred: torch.Tensor, target: torch.Tensor) -> float:
 
 
 def linear_probe_r2(z_train: torch.Tensor, s_train: torch.Tensor, z_val: torch.Tensor,
-                    s_val: torch.Tensor, physics_names: list[str], *, skip: int = 0
-                    ) -> dict[str, float]:
+                    s_val: torch.Tensor, physics_names: list[str], *, skip: int = 0,
+                    rotating: bool = False) -> dict[str, float]:
     """Fit a linear probe z → hidden state on training episodes, R² on validation episodes.
 
     Args:
@@ -103,10 +114,12 @@ def linear_probe_r2(z_train: torch.Tensor, s_train: torch.Tensor, z_val: torch.T
         s_train, s_val: the matching ``physics_state`` ``[N, L, d_s]``.
         physics_names: names of the ``physics_state`` columns.
         skip: leading steps of each episode left out (the filter's warm-up).
+        rotating: also probe each angular velocity as a rotating vector (:func:`probe_targets`).
     """
     flat = lambda t: t[:, skip:].reshape(-1, t.shape[-1])  # noqa: E731
     zt, zv = flat(z_train), flat(z_val)
-    tt, tv = probe_targets(flat(s_train), physics_names), probe_targets(flat(s_val), physics_names)
+    tt = probe_targets(flat(s_train), physics_names, rotating=rotating)
+    tv = probe_targets(flat(s_val), physics_names, rotating=rotating)
     zv1 = torch.cat([zv.double(), torch.ones(zv.shape[0], 1, dtype=torch.float64)], dim=1)
     return {name: r2_score(zv1 @ fit_linear_probe(zt, tt[name]), tv[name]) for name in tt}
 
