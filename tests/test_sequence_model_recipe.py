@@ -111,16 +111,17 @@ def test_a_nan_loss_stops_training_with_a_message_and_leaves_weights_alone():
 
 
 @pytest.mark.slow
-def test_pendulum_state_model_learns_the_hidden_velocity_in_two_minutes(tmp_path):
+def test_pendulum_state_model_learns_the_hidden_velocity_in_1500_updates(tmp_path):
     """A real (small) training run: the linear probe must find the velocity the model inferred,
-    and open-loop prediction must beat the naive predictor clearly."""
+    and open-loop prediction must beat the naive predictor clearly. Bounded by updates, not
+    minutes (about one on two idle cores): a busy machine must not change what is learnt."""
     data = tmp_path / "pend"
     collect_dataset("pendulum-state", episodes=300, steps=50, out=data, seed=0, progress=False)
     summary = seq.main(config(env="pendulum-state", data=str(data), out=str(tmp_path / "r"),
-                                  updates=1500, minutes=2.0, batch_size=32, seq_len=32,
+                                  updates=1500, batch_size=32, seq_len=32,
                                   val_every=10_000, log_every=100, fisher_batches=1,
                                   progress=False, ma_rate=0.95))
-    assert summary["probe_r2"]["velocity"] > 0.5, summary
+    assert summary["updates"] == 1500 and summary["probe_r2"]["velocity"] > 0.5, summary
     assert summary["mse30"] < 0.5 * summary["mse30_naive"], summary
 
 
