@@ -393,8 +393,9 @@ class MBACAgent:
         self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
         self.eval_env = acting_env(self._on_model_device(
             self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)
+        self._eval_batch_env = self._eval_batch() if cfg.collect_workers == 1 else None
         self.eval_envs = acting_env(self._on_model_device(
-            self._eval_batch() if cfg.collect_workers == 1 else
+            self._eval_batch_env if self._eval_batch_env is not None else
             self._make_workers("eval", cfg.seed + 1000, self.eval_len)), self.world_model)
         self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
         self.replay = make_replay_buffer(self._scratch(), cfg.buffer_size, cfg.seq_len)
@@ -697,19 +698,12 @@ class MBACAgent:
             return env.sim
         sims = {"env": sim(self.env), "warmup_env": sim(self.warmup_env),
                 "eval_env": sim(self.eval_env)}
-        batch = self._eval_serial()
+        batch = self._eval_batch_env
         if batch is not None:
             if batch.is_closed:  # started here, not at its first reset: its RNGs can be set
                 batch.start()
             sims.update({f"eval_batch{i}": sim(env) for i, env in enumerate(batch._envs)})
         return sims
-
-    def _eval_serial(self) -> SerialEnv | None:
-        """The SerialEnv of :meth:`_eval_batch` inside ``eval_envs`` (None with workers)."""
-        env = self.eval_envs
-        while not isinstance(env, (SerialEnv, ParallelEnv)):
-            env = env.base_env
-        return env if isinstance(env, SerialEnv) else None
 
     def _start_rngs(self) -> dict:
         """The envs' start-state RNGs: the simulators' here and, with ``collect_workers`` > 1,
