@@ -105,10 +105,12 @@ MBAC_PRESETS: dict[tuple[str, str], dict] = {
     # one update per two collected decisions (the balance comes at about the same env steps
     # as with one per decision, in half the updates), the actor-critic step beside the world
     # model's on the second core, and evaluations every 4k env steps (a stop at --stop-return
-    # comes within 1k updates of the balance)
+    # comes within 1k updates of the balance), and a quarter of the imagination starts drawn in
+    # proportion to the replayed reward (the balance in fewer updates)
     ("pendulum-state", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, batch_size=64, warmup_updates=1000,
                                     env_steps=100_000, eval_every=4000, collect_every=50,
-                                    overlap_actor_critic=True, obs_scale=0.05, zeta_rec=-3.08),
+                                    overlap_actor_critic=True, obs_scale=0.05, zeta_rec=-3.08,
+                                    imagine_reward_share=0.25),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]
