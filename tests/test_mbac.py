@@ -660,15 +660,19 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
 
 
 def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
+    """... and each stage with its own threads: the state stage's overlapped actor-critic takes
+    a core from its updates, the pixel stage after it has the machine's again."""
     from mbac_dssm.recipes import curriculum_mbac as curriculum
 
     tiny = ("--init-steps 20 --warmup-updates 2 --traj-len 10 --collect-every 2 --eval-every "
             "10000 --eval-episodes 1 --final-episodes 1 --batch-size 4 --seq-len 8 --d-y 4 "
             "--d-z 3 --conv-channels 8 8 8 --fisher-batches 1")
     cfg = curriculum.Config(out=str(tmp_path / "cp"), system="cartpole", state_env_steps=240,
-                            pixel_env_steps=240, stage_args=tiny, threads=1, progress=False,
-                            preset="cpu")
+                            pixel_env_steps=240, stage_args=tiny, progress=False, preset="cpu")
+    machine = torch.get_num_threads()
     summary = curriculum.main(cfg)
+    assert summary["state"]["threads"] == max(1, machine - 1)  # its preset overlaps
+    assert summary["pixels"]["threads"] == machine == torch.get_num_threads()
     state = json.loads((tmp_path / "cp" / "state" / "config.json").read_text())
     pixels = json.loads((tmp_path / "cp" / "pixels" / "config.json").read_text())
     assert (state["env"], pixels["env"]) == ("cartpole-state", "cartpole-pixels")

@@ -842,7 +842,8 @@ class Clock:
 def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> dict:
     """The run's ``summary.json``: the final return beside the random policy's, and what ended
     the run (``stopped_by``: ``env_steps``, ``stop_return`` or ``minutes``; with the last the
-    result depends on the machine's speed: ``minutes_cap_bound``)."""
+    result depends on the machine's speed: ``minutes_cap_bound``) and the torch threads its
+    updates used (``--overlap-actor-critic``'s worker has one more core of its own)."""
     cfg = agent.cfg
     return {
         "env": cfg.env, "method": cfg.method, "preset": cfg.preset, "seed": cfg.seed,
@@ -851,7 +852,7 @@ def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> 
         "random_return": random["mean"], "random_return_std": random["std"],
         "env_steps": agent.env_steps,
         "decisions": agent.counters["decisions"], "updates": agent.updates,
-        "wall_s": round(agent.counters["wall_s"], 1),
+        "wall_s": round(agent.counters["wall_s"], 1), "threads": torch.get_num_threads(),
         "stopped_by": stopped_by, "minutes_cap_bound": stopped_by == "minutes",
         "initial_phase_ended_at": int(agent.rewo.switched_at),
         "init_from": cfg.init_from, "agent_from": cfg.agent_from,

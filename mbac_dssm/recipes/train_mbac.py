@@ -60,12 +60,25 @@ def start(cfg: MBACConfig | Resume) -> MBACAgent:
 
 
 def main(cfg: MBACConfig | Resume) -> dict:
+    """Run (or resume) one MBAC run to its end; its summary. The updates use ``--threads``, or
+    the threads torch has when it starts (one fewer with ``--overlap-actor-critic``, whose
+    worker takes a core of its own); the count torch had is restored when the run ends, so
+    that a stage run after it in the same process (the curriculum's pixel stage after its
+    state base) starts from the machine's, not from this run's."""
     agent = start(cfg)
+    threads = torch.get_num_threads()
+    if agent.cfg.threads:
+        torch.set_num_threads(agent.cfg.threads)
+    elif agent.cfg.overlap_actor_critic:
+        torch.set_num_threads(max(1, threads - 1))
+    try:
+        return _run(agent)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(agent: MBACAgent) -> dict:
     cfg = agent.cfg
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    elif cfg.overlap_actor_critic:  # the actor-critic worker takes a core of its own
-        torch.set_num_threads(max(1, torch.get_num_threads() - 1))
     logger = make_logger(cfg, agent.out, agent.logger_state)  # a resumed one: as checkpointed
     clock = Clock(agent.counters["wall_s"])
     progress = Progress(agent, logger, clock)
