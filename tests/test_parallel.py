@@ -86,6 +86,7 @@ def test_the_recipe_with_two_workers_keeps_updates_per_collected_decision(tmp_pa
     from mbac_dssm.recipes import train_mbac as mbac
 
     cfg = _config(out=str(tmp_path / "run"), env_steps=480)  # 160 warm-up + 2 cycles of 2 x 80
+    threads = torch.get_num_threads()
     summary = mbac.main(cfg)
     ckpt = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
     counters = ckpt["counters"]
@@ -96,7 +97,8 @@ def test_the_recipe_with_two_workers_keeps_updates_per_collected_decision(tmp_pa
     replay = read_memmap_tree(tmp_path / "run" / ckpt["replay"]["folder"], ckpt["replay"]["len"])
     episodes = replay["observation"].view(-1, cfg.traj_len, 2)
     assert not torch.equal(episodes[2], episodes[3]) and not torch.equal(episodes[4], episodes[5])
-    assert torch.get_num_threads() == 1  # the workers left --threads alone
+    assert cfg.threads == 1 == summary["threads"]  # the workers left --threads alone
+    assert torch.get_num_threads() == threads  # and the run gave back the count it found
 
 
 def test_collect_workers_below_one_are_refused(tmp_path, capsys):
