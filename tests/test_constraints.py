@@ -107,6 +107,35 @@ def test_initial_phase_means_reconstructs_through_the_means_until_the_main_phase
     assert means(batch.clone())["rec"] != means(batch.clone())["rec"]
 
 
+def test_initial_phase_kl_z_weights_kl_z_by_one_in_the_initial_phase_and_leaves_kl_y_off():
+    from tensordict import TensorDict
+
+    from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+    from mbac_dssm.objectives import DVBFLoss
+
+    torch.manual_seed(0)
+    wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_y=4, d_z=3))
+    batch = TensorDict(observation=torch.randn(4, 10, 2), action=torch.rand(4, 10, 1) * 2 - 1,
+                       batch_size=[4, 10])
+    loss = DVBFLoss(wm, REWO(zeta_rec=-1e9, lambda_init=10.0), initial_phase_means=True,
+                    initial_phase_kl_z=True)
+    plain = DVBFLoss(wm, REWO(zeta_rec=-1e9, lambda_init=10.0), initial_phase_means=True)
+    out, ref = loss(batch.clone()), plain(batch.clone())
+    exact = wm.elbo(batch["observation"], batch["action"], sample_latents=False).terms
+    assert exact.kl_z > 0
+    torch.testing.assert_close(out["loss_kl_z"], exact.kl_z)  # weight 1 in the initial phase
+    assert out["loss_kl_y"] == 0 and ref["loss_kl_z"] == 0  # KL_y off; off without the flag
+    torch.testing.assert_close(out["loss_rec"], ref["loss_rec"])
+    # its gradient reaches the measurement (the z-encoder), which reconstruction shares
+    wm.zero_grad()
+    out["loss_kl_z"].backward()
+    assert wm.z_encoder.net[0].weight.grad.abs().sum() > 0
+    loss.rewo._initial_phase.fill_(False)  # main phase: the REWO weights, as without the flag
+    main = loss(batch.clone())
+    torch.testing.assert_close(main["loss_kl_z"], main["kl_z"])
+    assert loss.rewo.weights() == (10.0, 1.0)
+
+
 def test_initial_phase_measurement_adds_the_measurement_path_to_the_initial_phase_only():
     from tensordict import TensorDict
 

@@ -104,6 +104,10 @@ class WorldModelTrainingConfig:
     """during REWO's initial phase, also reconstruct through the measurement q_meas(z | y) alone,
     without the fusion (docs/method.md): the frame encoder's whole gradient when a sharp, frozen
     transition would leave it a few per cent"""
+    initial_phase_kl_z: bool = False
+    """during REWO's initial phase, also minimise KL_z (the posterior held to the transition's
+    prediction, KL_y still off): beside a base's transition it pins z to the base's coordinates,
+    which reconstruction alone leaves free (docs/method.md)"""
     psi_lr_scale: float = 0.1
     """pt / bu: learning-rate scale of ψ during the initial phase"""
     new_lr_scale: float | None = None
@@ -162,7 +166,7 @@ class WorldModelTrainingConfig:
           "grad_clip", "conv_precision", "mlp_precision")),
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
          ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate",
-          "initial_phase_means", "initial_phase_measurement")),
+          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z")),
         ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
          "that holds ψ near it (§3.2.1)",
          ("psi_lr_scale", "new_lr_scale", "freeze", "init_task_parts", "action_gain",
@@ -174,7 +178,7 @@ class WorldModelTrainingConfig:
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
                                                 "initial_phase_measurement", "new_lr_scale",
                                                 "action_gain", "action_gain_fixed",
-                                                "init_task_parts")
+                                                "init_task_parts", "initial_phase_kl_z")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {"initial_phase_measurement_every": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the
@@ -273,7 +277,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
                 ma_rate=cfg.ma_rate).to(cfg.device)
     loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
-                    initial_phase_measurement=cfg.initial_phase_measurement)
+                    initial_phase_measurement=cfg.initial_phase_measurement,
+                    initial_phase_kl_z=cfg.initial_phase_kl_z)
     loss.set_keys(observation=obs_key)
     curriculum = None
     if cfg.method == "bu":

@@ -19,8 +19,9 @@ class DVBFLoss(LossModule):
     input TensorDict. Returns a TensorDict with
 
     * ``loss_rec`` = ``w_rec · rec``, ``loss_kl_z`` = ``w_kl · kl_z``, ``loss_kl_y`` = ``w_kl · kl_y``
-      where ``(w_rec, w_kl)`` is ``(1, 0)`` in REWO's initial phase and ``(λ_rec, 1)`` after;
-      their sum is the objective to minimise;
+      where ``(w_rec, w_kl)`` is ``(1, 0)`` in REWO's initial phase and ``(λ_rec, 1)`` after
+      (``kl_z``'s weight is 1 in the initial phase too with ``initial_phase_kl_z``); their sum is
+      the objective to minimise;
     * detached diagnostics: ``rec`` (the reconstruction NLL, nats per step), ``kl_z``, ``kl_y``,
       ``neg_elbo`` (``rec + kl_z + kl_y``), ``lambda_rec``, ``initial_phase``, and, with
       ``initial_phase_measurement`` during the initial phase only, ``rec_meas`` (the
@@ -49,6 +50,12 @@ class DVBFLoss(LossModule):
             encoder ~3 % of the latent and its gradient; this term gives it all of it, while the
             shared y-decoder keeps both paths in one coordinate system. REWO's threshold is still
             read on the fused ``rec``; the main phase drops the term.
+        initial_phase_kl_z: in REWO's initial phase, also minimise ``kl_z`` (weight 1; ``kl_y``
+            stays off): the posterior held to the transition's prediction. Reconstruction alone
+            is met by fresh decoders in any coordinates of z; beside a base's transition (frozen
+            or held by the constraint) ``kl_z`` pins z to the base's coordinates, the ones the
+            transition's dynamics define (docs/results.md, "Where the pixel latent space takes
+            the base's coordinates"). The main phase weights it as before.
 
     Example:
         >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
@@ -79,12 +86,14 @@ class DVBFLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, world_model: MultiLevelDVBF, rewo: REWO, *,
-                 initial_phase_means: bool = False, initial_phase_measurement: bool = False):
+                 initial_phase_means: bool = False, initial_phase_measurement: bool = False,
+                 initial_phase_kl_z: bool = False):
         super().__init__()
         self.world_model = world_model
         self.rewo = rewo
         self.initial_phase_means = bool(initial_phase_means)
         self.initial_phase_measurement = bool(initial_phase_measurement)
+        self.initial_phase_kl_z = bool(initial_phase_kl_z)
         if world_model.config.pixels:
             self.set_keys(observation="pixels")
 
@@ -105,10 +114,11 @@ class DVBFLoss(LossModule):
                                          measurement_rec=measurement)
         tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
+        w_kl_z = 1.0 if initial and self.initial_phase_kl_z else w_kl
         rec = terms.rec + terms.rec_meas if measurement else terms.rec
         out = TensorDict({
             "loss_rec": w_rec * rec,
-            "loss_kl_z": w_kl * terms.kl_z,
+            "loss_kl_z": w_kl_z * terms.kl_z,
             "loss_kl_y": w_kl * terms.kl_y,
             "rec": terms.rec.detach(),
             "kl_z": terms.kl_z.detach(),
