@@ -123,3 +123,30 @@ def test_the_latent_probe_reads_the_runs_replay_as_its_trajectories(tiny_run, ca
     assert all(v <= 1.0 for v in r2.values())
     main(["latent_probe", str(tiny_run), "--trajectories", "4"])
     assert "velocity               R² " in capsys.readouterr().out
+
+
+def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alone(
+        tiny_run, tmp_path, capsys):
+    """A run whose world model starts as its base's (ψ frozen, the task parts loaded: z is z_base)
+    is aligned at its first warm-up update; ``--set`` changes the replayed values, the run's
+    folder is left as it was, and a run without a base or an unknown field is refused."""
+    import json
+
+    saved = json.loads((tiny_run / "config.json").read_text())
+    run = tmp_path / "transferred"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps(
+        {**saved, "method": "pt", "init_from": str(tiny_run / "checkpoint.pt"),
+         "freeze": ["z_encoder", "transition", "initial_net"], "init_task_parts": True,
+         "out": str(run)}))
+    main(["warmup_alignment", str(run), "--updates", "4", "--every", "2", "--threads", "1",
+          "--set", "lr_model=1e-6"])
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["update"] for r in rows] == [1, 2, 4]
+    assert rows[0]["identity_r2"] > 0.99 and rows[0]["angle_err"] < rows[0]["base_angle_err"] + 1
+    assert {"rec", "initial_phase", "lambda_rec", "linear_r2", "y_saturation"} <= set(rows[0])
+    assert sorted(p.name for p in run.iterdir()) == ["config.json"]
+    with pytest.raises(SystemExit, match="not an MBAC field"):
+        main(["warmup_alignment", str(run), "--set", "no_such_field=1"])
+    with pytest.raises(SystemExit, match="names no base"):
+        main(["warmup_alignment", str(tiny_run)])

@@ -8,5 +8,6 @@ measures speed against an alternative is in ``benchmarks/``.)
 """
 
 NAMES = ("action_gain_fit", "critic_values", "fusion_weight", "imagination_support",
-         "latent_probe", "policy_bands", "swingup_reference", "transfer_alignment")
+         "latent_probe", "policy_bands", "swingup_reference", "transfer_alignment",
+         "warmup_alignment")
 """the diagnostics, one module of this package each"""
