@@ -637,8 +637,9 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     # by default the base's transition is kept (the latent space stays the state agent's)
     pixel_cfg = pixels["config"]
     assert tuple(pixel_cfg["freeze"]) == ("transition",) and pixel_cfg["initial_phase_means"]
-    assert pixel_cfg["initial_phase_measurement"]
+    assert pixel_cfg["initial_phase_measurement"] and pixel_cfg["initial_phase_kl_z"]
     assert not state["config"]["initial_phase_measurement"]  # the pixel stage's only
+    assert not state["config"]["initial_phase_kl_z"]
     assert (state["config"]["collect_every"], pixel_cfg["collect_every"]) == (2, 3)  # --pixel-args
     # the pixel stage ends at its own confirmed balance, evaluated at its own pace
     assert (pixel_cfg["stop_return"], pixel_cfg["eval_every"]) == (800.0, 2000)

@@ -10,7 +10,8 @@ pendulum (``--system pendulum``, the main job) or the cart-pole (``--system cart
    then keeps the state agent's ``--actor-loc-bound``, unless ``--stage-args`` names one). By
    default the base's transition stays frozen (``--freeze transition``) and REWO's initial
    phase reconstructs through the means, and through the measurement q_meas(z | y) alone as
-   well (``--initial-phase-measurement``): the pixel agent's latent space is then the state
+   well (``--initial-phase-measurement``), with KL_z on from the start
+   (``--initial-phase-kl-z``): the pixel agent's latent space is then the state
    agent's, so the state agent's actor, critic and reward model act on it from the start
    (docs/results.md, "One latent space: why the pixel stage freezes the transition"). It ends
    once it has learnt the swing-up (``--pixel-stop-return``) or at its env-step budget.
@@ -96,6 +97,11 @@ class Config:
     """the pixel stage's REWO initial phase also reconstructs through the measurement q_meas(z |
     y) alone (--initial-phase-measurement of the MBAC recipe): the frozen transition's sharp
     prediction leaves the fresh frame encoder a few per cent of the fused latent"""
+    initial_phase_kl_z: bool = True
+    """the pixel stage's REWO initial phase also minimises KL_z (--initial-phase-kl-z of the MBAC
+    recipe): the frozen transition's prediction pins the fresh frame encoder's latent to the
+    state agent's coordinates within a few hundred updates, which reconstruction alone leaves
+    free"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     train_mbac.py flags)"""
@@ -114,7 +120,7 @@ class Config:
         ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
           "pixel_eval_every", "pixel_minutes", "freeze",
-          "initial_phase_means", "initial_phase_measurement")),
+          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z")),
         ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
     )
     """the flags' sections in ``--help`` and ``--print-config``"""
@@ -167,6 +173,7 @@ def main(cfg: Config) -> dict:
                    stop_return=cfg.pixel_stop_return, run_name=f"{name}-pixels",
                    **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
                       "initial_phase_measurement": cfg.initial_phase_measurement,
+                      "initial_phase_kl_z": cfg.initial_phase_kl_z,
                       **common, "eval_every": cfg.pixel_eval_every, **pixel_only})
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
