@@ -150,3 +150,5 @@ def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alo
         main(["warmup_alignment", str(run), "--set", "no_such_field=1"])
     with pytest.raises(SystemExit, match="names no base"):
         main(["warmup_alignment", str(tiny_run)])
+    with pytest.raises(SystemExit, match="base nowhere/checkpoint.pt is not found from here"):
+        main(["warmup_alignment", str(run), "--set", "init_from=nowhere/checkpoint.pt"])

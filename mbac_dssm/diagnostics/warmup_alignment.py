@@ -99,6 +99,10 @@ def main(argv: list[str] | None = None) -> None:
     unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(MBACConfig)})
     if unknown:
         raise SystemExit(f"error: --set {', '.join(unknown)}: not an MBAC field")
+    base = changes.get("init_from", saved["init_from"])
+    if not Path(base).is_file():
+        raise SystemExit(f"error: the run's base {base} is not found from here: run this where "
+                         f"the run was started, or give --set init_from=PATH")
     threads = torch.get_num_threads()
     with tempfile.TemporaryDirectory() as tmp:
         cfg = config_from_dict(MBACConfig, {**saved, **changes, "out": tmp, "progress": False})
