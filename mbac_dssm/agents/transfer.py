@@ -106,6 +106,20 @@ def with_action_gain(world_model: MultiLevelDVBF, gain: torch.Tensor) -> MultiLe
     return copy.eval()
 
 
+def alignment_episodes(env_name: str, action_repeat: int | None, *, episodes: int = 8,
+                       steps: int = 100, seed: int = 1):
+    """``[episodes, steps]`` random-action episodes from random states in ``env_name`` (with
+    ``"physics_state"``), the same for the same seed: what the alignment is measured on."""
+    env = make_env(env_name, action_repeat=action_repeat, max_steps=steps, seed=seed,
+                   reset_mode="random")
+    try:
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            return torch.stack([env.rollout(steps) for _ in range(episodes)])
+    finally:
+        env.close()
+
+
 def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *,
                        episodes: int = 8, steps: int = 100, seed: int = 1) -> dict[str, float]:
     """:func:`~mbac_dssm.evaluation.metrics.latent_alignment` of a run's world model
@@ -135,14 +149,8 @@ def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *
     gain = model.action_gain()
     if gain is not None and base_model.action_gain() is None:
         base_model = with_action_gain(base_model, gain)
-    env = make_env(cfg["env"], action_repeat=cfg.get("action_repeat"), max_steps=steps,
-                   seed=seed, reset_mode="random")
-    try:
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            played = torch.stack([env.rollout(steps) for _ in range(episodes)])
-    finally:
-        env.close()
+    played = alignment_episodes(cfg["env"], cfg.get("action_repeat"), episodes=episodes,
+                                steps=steps, seed=seed)
     obs_key = "pixels" if "pixels" in played.keys() else "observation"
     return latent_alignment(model, base_model, played, obs_key,
                             domain=get_task(cfg["env"]).domain)

@@ -24,10 +24,10 @@ from pathlib import Path
 import torch
 
 from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
-from mbac_dssm.agents.transfer import world_model_of
+from mbac_dssm.agents.transfer import alignment_episodes, world_model_of
 from mbac_dssm.cli import config_from_dict
 from mbac_dssm.diagnostics.common import diagnostic_parser
-from mbac_dssm.envs import get_task, make_env
+from mbac_dssm.envs import get_task
 from mbac_dssm.evaluation.metrics import latent_alignment
 
 
@@ -46,14 +46,7 @@ def warmup_rows(cfg: MBACConfig, updates: int, every: int, *, eval_every: int = 
     """Run ``cfg``'s random warm-up data and ``updates`` world-model updates; yield a row every
     ``every`` updates (and after the first)."""
     base_model, _ = world_model_of(cfg.init_from)
-    env = make_env(cfg.env, action_repeat=cfg.action_repeat, max_steps=100, seed=seed,
-                   reset_mode="random")
-    try:
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            played = torch.stack([env.rollout(100) for _ in range(episodes)])
-    finally:
-        env.close()
+    played = alignment_episodes(cfg.env, cfg.action_repeat, episodes=episodes, seed=seed)
     obs_key = "pixels" if "pixels" in played.keys() else "observation"
     agent = MBACAgent(cfg)
     try:
