@@ -684,6 +684,32 @@ def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
     assert alignment["linear_r2"] <= 1.0 and 0.0 <= alignment["angle_err"] <= 180.0
 
 
+def test_curriculum_pixel_warmup_is_its_own_unless_stage_or_pixel_args_name_it():
+    """The pixel stage's warm-up: the curriculum's --pixel-warmup-updates (600, where REWO's
+    initial phase ends with KL_z), not the pixel preset's 1,500; --stage-args, then
+    --pixel-args, override it; the state stage keeps its preset's."""
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    def pixel_warmup(argv):
+        cfg = curriculum.parse_config(curriculum.Config, argv)
+        common = curriculum.stage_flags(cfg.stage_args, "--stage-args")
+        pixel_only = curriculum.stage_flags(cfg.pixel_args, "--pixel-args")
+        values = curriculum.pixel_stage_values(cfg, "base.pt", "run", common, pixel_only)
+        assert values["env"] == "pendulum-pixels" and values["init_from"] == "base.pt"
+        assert values["run_name"] == "run-pixels"
+        return values["warmup_updates"]
+
+    assert curriculum.Config().pixel_warmup_updates == 600
+    from mbac_dssm.agents.presets import mbac_preset
+
+    assert mbac_preset("pendulum-pixels", "cpu")["warmup_updates"] == 1500  # the preset's own
+    assert pixel_warmup([]) == 600
+    assert pixel_warmup(["--pixel-warmup-updates", "900"]) == 900
+    assert pixel_warmup(["--stage-args", "--warmup-updates 7"]) == 7
+    assert pixel_warmup(["--stage-args", "--warmup-updates 7",
+                         "--pixel-args", "--warmup-updates 9"]) == 9
+
+
 @pytest.mark.parametrize("flag, value", [("--stage-args", "--seed 3"),
                                          ("--stage-args", "--env pendulum-pixels"),
                                          ("--pixel-args", "--minutes 5"),

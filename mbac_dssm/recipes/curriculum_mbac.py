@@ -88,6 +88,12 @@ class Config:
     --pixel-stop-return)"""
     pixel_minutes: float = 0.0
     """safety cap on the pixel agent's wall-clock minutes (0: none)"""
+    pixel_warmup_updates: int = 600
+    """world-model-only updates of the pixel stage before its actor-critic trains
+    (--warmup-updates of the MBAC recipe; --stage-args and --pixel-args override it): with the
+    base's transition and KL_z, REWO's initial phase ends after ~550-650 updates with the pixel
+    latent on the state agent's coordinates, so the carried-over agent can collect from there
+    (docs/results.md, "The levers")"""
     freeze: tuple[str, ...] = ("transition",)
     """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
     thesis' bu, every part of ψ trained under the constraint)"""
@@ -119,7 +125,7 @@ class Config:
          ("state_env_steps", "state_stop_return", "state_minutes")),
         ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
-          "pixel_eval_every", "pixel_minutes", "freeze",
+          "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "freeze",
           "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z")),
         ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
     )
@@ -150,6 +156,24 @@ def stage_flags(argv: str, flag: str, own: tuple[str, ...] = OWN_FIELDS) -> dict
     return values
 
 
+def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_only: dict
+                       ) -> dict:
+    """The pixel stage's MBAC values: the curriculum's own, then ``common`` (the stages' shared
+    values and --stage-args), then --pixel-args (``pixel_only``), each overriding the one
+    before; ``base`` is the state stage's checkpoint, ``name`` the run's logging name."""
+    return dict(env=f"{cfg.system}-pixels", method=cfg.method, init_from=base,
+                agent_from=base if cfg.agent_from_base else None,
+                agent_from_reward=cfg.agent_from_base, env_steps=cfg.pixel_env_steps,
+                minutes=cfg.pixel_minutes, stop_return=cfg.pixel_stop_return,
+                run_name=f"{name}-pixels",
+                **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
+                   "initial_phase_measurement": cfg.initial_phase_measurement,
+                   "initial_phase_kl_z": cfg.initial_phase_kl_z,
+                   "warmup_updates": cfg.pixel_warmup_updates,
+                   **common,
+                   "eval_every": cfg.pixel_eval_every, **pixel_only})
+
+
 def main(cfg: Config) -> dict:
     out = Path(cfg.out)
     common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress,
@@ -166,15 +190,7 @@ def main(cfg: Config) -> dict:
     if cfg.agent_from_base and "actor_loc_bound" not in common:  # the loaded actor's own form
         saved = json.loads((out / "state" / "config.json").read_text())
         common["actor_loc_bound"] = float(saved.get("actor_loc_bound", 0.0))
-    pixels = stage(out / "pixels", env=f"{cfg.system}-pixels", method=cfg.method, init_from=base,
-                   agent_from=base if cfg.agent_from_base else None,
-                   agent_from_reward=cfg.agent_from_base,
-                   env_steps=cfg.pixel_env_steps, minutes=cfg.pixel_minutes,
-                   stop_return=cfg.pixel_stop_return, run_name=f"{name}-pixels",
-                   **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
-                      "initial_phase_measurement": cfg.initial_phase_measurement,
-                      "initial_phase_kl_z": cfg.initial_phase_kl_z,
-                      **common, "eval_every": cfg.pixel_eval_every, **pixel_only})
+    pixels = stage(out / "pixels", **pixel_stage_values(cfg, base, name, common, pixel_only))
     summary = {
         "pixel_return": pixels["eval_return"], "pixel_return_std": pixels["eval_return_std"],
         "random_return": pixels["random_return"], "state_base_return": state["eval_return"],
@@ -198,7 +214,8 @@ def cli(argv=None) -> dict:
     with error_boundary(*RUN_ERRORS):
         cfg = parse_config(Config, argv, description=__doc__)
         check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
-                                        "pixel_stop_return", "pixel_minutes"))
+                                        "pixel_stop_return", "pixel_minutes",
+                                        "pixel_warmup_updates"))
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))
