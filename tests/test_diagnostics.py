@@ -152,3 +152,48 @@ def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alo
         main(["warmup_alignment", str(tiny_run)])
     with pytest.raises(SystemExit, match="base nowhere/checkpoint.pt is not found from here"):
         main(["warmup_alignment", str(run), "--set", "init_from=nowhere/checkpoint.pt"])
+
+
+def test_one_step_coefficients_recover_a_linear_law():
+    """The regression balance_support compares the model against the truth with: exact on data
+    that follow change = a·angle + b·velocity + c·action + d."""
+    from mbac_dssm.diagnostics.balance_support import one_step_coefficients
+
+    g = torch.Generator().manual_seed(0)
+    angle, velocity, action = (torch.randn(200, generator=g, dtype=torch.float64)
+                               for _ in range(3))
+    change = 0.05 * angle + 0.08 * velocity - 0.046 * action + 0.01
+    a, b, c = one_step_coefficients(angle, velocity, action, change).tolist()
+    assert (a, b, c) == pytest.approx((0.05, 0.08, -0.046), abs=1e-9)
+
+
+def test_balance_support_holds_the_true_cartpole_and_reads_a_real_run(tmp_path, capsys, tiny_run):
+    """On a real (tiny) cart-pole run: the true-state LQR holds the pole (the figure does not
+    depend on the run), every probe and share is a proper number, the print names each part;
+    a task without an upright start (the pendulum) is refused with one error line."""
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.diagnostics.balance_support import balance_support
+    from mbac_dssm.diagnostics.common import resumed_copy
+    from mbac_dssm.recipes import train_mbac as mbac
+
+    out = tmp_path / "cp"
+    mbac.main(with_preset(mbac.Config, mbac_defaults, env="cartpole-state", preset="cpu",
+                          out=str(out), env_steps=400, init_steps=40, warmup_updates=2,
+                          traj_len=20, collect_every=2, eval_every=10_000, eval_episodes=1,
+                          final_episodes=1, batch_size=4, seq_len=8, d_y=4, d_z=4,
+                          fisher_batches=1, overlap_actor_critic=False, threads=1,
+                          progress=False))
+    with resumed_copy(out) as agent:
+        r = balance_support(agent, episodes=4, horizon=6)
+    assert r["lqr_return"] > 990 and r["lqr_noisy_return"] > 500
+    assert set(r["probe"]) == {"cart_pos", "phi", "cart_vel", "phi_dot"}
+    assert all(p["r2"] <= 1.0 and p["rmse"] >= 0.0 for p in r["probe"].values())
+    assert len(r["lqr_on_probe_returns"]) == 5
+    assert r["one_step"]["true"][1] == pytest.approx(0.081, abs=0.02)  # the physics' own b
+    assert all(0.0 <= x <= 1.0 for v in r["imagined"].values() for x in v["held"])
+    assert len(r["imagined"]) == 4
+    main(["balance_support", str(out), "--episodes", "4", "--horizon", "6"])
+    printed = capsys.readouterr().out
+    assert "LQR on the probe of z (real env)" in printed and "critic: mean V" in printed
+    with pytest.raises(SystemExit, match="no upright start"):
+        main(["balance_support", str(tiny_run), "--episodes", "2"])

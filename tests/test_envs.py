@@ -142,6 +142,31 @@ def test_reference_controller_swings_both_poles_up_and_a_pump_alone_never_holds(
     assert (swing_up_time(episode[:3]), top_entries(episode[4:])) == (3, 1)
 
 
+def test_upright_lqr_holds_the_cartpole_that_falls_without_it():
+    """LQR on DMC's cart-pole linearised at rest upright over one decision (action repeat 8): the
+    open loop has an unstable mode, the closed loop none; the gain holds the pole from DMC's
+    balance start for a whole episode; no action lets it fall; the law is a = clip(−K s)."""
+    from mbac_dssm.evaluation.reference import UprightLQR, linearize_upright, upright_lqr_gain
+
+    A, B = linearize_upright("cartpole-state", action_repeat=8)
+    K = upright_lqr_gain("cartpole-state", action_repeat=8)
+    assert A.shape == (4, 4) and B.shape == (4, 1) and K.shape == (1, 4)
+    assert np.abs(np.linalg.eigvals(A)).max() > 1.2  # falls by ~1.4x a decision
+    assert np.abs(np.linalg.eigvals(A - B @ K.numpy())).max() < 0.95
+    assert B[2, 0] > 0 > B[3, 0]  # pushing the cart right tips the pole back
+    returns = {}
+    for name, gain in (("lqr", K), ("none", torch.zeros_like(K))):
+        env = make_env("cartpole-state", action_repeat=8, seed=0, reset_mode="upright")
+        played = env.rollout(env.max_steps, policy=UprightLQR(gain, [1]),
+                             break_when_any_done=False)
+        returns[name] = float(played["next", "reward"].sum())
+        env.close()
+    assert returns["lqr"] > 990 and returns["none"] < 800, returns
+    state = torch.tensor([[0.1, 2 * np.pi + 0.05, 0.0, -0.2]])  # the angle wraps to 0.05
+    expected = (-(torch.tensor([[0.1, 0.05, 0.0, -0.2]]) @ K.T)).clamp(-1, 1)
+    assert torch.allclose(UprightLQR(K, [1]).act(state), expected, atol=1e-5)
+
+
 def test_heavy_pendulum_has_a_different_background():
     frames = {n: make_env(n, seed=0).reset()["pixels"].float() for n in
               ("pendulum-pixels", "pendulum-pixels-heavy")}

@@ -18,8 +18,11 @@ Example:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
+from typing import Sequence
 
+import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
@@ -91,3 +94,90 @@ def play(env: EnvBase, controller, episodes: int) -> tuple[list[float], list[int
         returns.append(float(td["next", "reward"].sum()))
         times.append(swing_up_time(td["next", "physics_state"]))
     return returns, times
+
+
+# -- holding the pole up: LQR on the linearised physics -------------------------------------------
+ANGLE_NAMES = ("theta", "phi")
+"""the hinge angles among the tasks' ``physics_state`` entries (wrapped to [−π, π))"""
+
+
+def linearize_upright(name: str, *, action_repeat: int | None = None, eps: float = 1e-5,
+                      **variant) -> tuple[np.ndarray, np.ndarray]:
+    """``(A, B)`` of ``s' ≈ A s + B u`` over one decision at rest upright (every position and
+    velocity 0: the cart centred, the pole up), by central differences of the task's own DMC
+    physics over ``action_repeat`` control steps with the action held (zero-order hold);
+    ``s`` is ``"physics_state"`` (positions, then velocities)."""
+    from mbac_dssm.envs.tasks import Simulator, get_task, resolve_variant
+
+    spec = dataclasses.replace(get_task(name), pixels=False)  # the physics alone
+    repeat = spec.default_action_repeat if action_repeat is None else int(action_repeat)
+    sim = Simulator(spec, image_size=32, action_repeat=repeat, seed=0,
+                    options=resolve_variant(spec, variant))
+    physics, nq = sim.physics, sim.physics.model.nq
+
+    def step(state: np.ndarray, u: float) -> np.ndarray:
+        with physics.reset_context():
+            physics.data.qpos[:], physics.data.qvel[:] = state[:nq], state[nq:]
+        physics.set_control(np.array([u]))
+        for _ in range(repeat):
+            physics.step()
+        return np.concatenate([physics.data.qpos, physics.data.qvel])
+
+    n = 2 * nq
+    rest, basis = np.zeros(n), np.eye(n) * eps
+    A = np.stack([(step(rest + e, 0.0) - step(rest - e, 0.0)) / (2 * eps) for e in basis], 1)
+    B = ((step(rest, eps) - step(rest, -eps)) / (2 * eps))[:, None]
+    sim.close()
+    return A, B
+
+
+def upright_lqr_gain(name: str, *, action_repeat: int | None = None, angle_cost: float = 20.0,
+                     action_cost: float = 1.0, **variant) -> torch.Tensor:
+    """The discrete LQR gain ``K`` ``[1, n]`` of :func:`linearize_upright` (``u = −K s``): state
+    cost 1 per entry and ``angle_cost`` on the hinge angle, ``action_cost`` on the action."""
+    import scipy.linalg
+
+    from mbac_dssm.envs.tasks import get_task
+
+    A, B = linearize_upright(name, action_repeat=action_repeat, **variant)
+    names = get_task(name).physics_names
+    Q = np.diag([angle_cost if k in ANGLE_NAMES else 1.0 for k in names])
+    R = np.array([[action_cost]])
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    return torch.as_tensor(K, dtype=torch.float32)
+
+
+class UprightLQR(TensorDictModuleBase):
+    """Holds the pole up: ``a = clip(−K s + σ ε, −1, 1)`` on the state under ``state_key`` (the
+    simulator's true ``"physics_state"``, or an estimate of it), angles wrapped to [−π, π).
+
+    Args:
+        gain: ``K`` ``[1, n]`` (:func:`upright_lqr_gain`).
+        angle_index: the entries of the state that are angles.
+        noise: σ of Gaussian action noise (0: none), drawn from ``generator``.
+        state_key: where the state is read.
+
+    in_keys: ``state_key``; out_keys: ``"action"`` (``[..., 1]``).
+    """
+
+    def __init__(self, gain: torch.Tensor, angle_index: Sequence[int], *, noise: float = 0.0,
+                 generator: torch.Generator | None = None, state_key: str = "physics_state"):
+        super().__init__()
+        self.gain, self.angle_index, self.noise = gain, list(angle_index), float(noise)
+        self.generator = generator
+        self.in_keys, self.out_keys = [state_key], ["action"]
+
+    def act(self, state: torch.Tensor) -> torch.Tensor:
+        """The action for states ``[..., n]``."""
+        s = state.clone()
+        a = s[..., self.angle_index]
+        s[..., self.angle_index] = torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+        u = -(s @ self.gain.T)
+        if self.noise:
+            u = u + self.noise * torch.randn(u.shape, generator=self.generator)
+        return u.clamp(-1.0, 1.0)
+
+    def forward(self, tensordict):
+        tensordict.set("action", self.act(tensordict.get(self.in_keys[0])))
+        return tensordict
