@@ -9,20 +9,24 @@ from mbac_dssm.diagnostics import NAMES
 from mbac_dssm.diagnostics.__main__ import main
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """A finished 100-env-step pendulum-state MBAC run from scratch (d_y 4, d_z 3)."""
+def train_tiny(out, env: str = "pendulum-state", **values):
+    """A finished tiny MBAC run from scratch in ``out`` (d_y 4, d_z 3 unless ``values`` say)."""
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.recipes import train_mbac as mbac
 
-    out = tmp_path_factory.mktemp("diagnostics") / "run"
-    mbac.main(with_preset(mbac.Config, mbac_defaults, env="pendulum-state", preset="cpu",
-                          out=str(out), env_steps=100, init_steps=40, warmup_updates=2,
-                          traj_len=20, collect_every=2, eval_every=10_000, eval_episodes=1,
-                          final_episodes=1, batch_size=4, seq_len=8, d_y=4, d_z=3,
-                          fisher_batches=1, overlap_actor_critic=False, threads=1,
-                          progress=False))
+    tiny = dict(env_steps=100, init_steps=40, warmup_updates=2, traj_len=20, collect_every=2,
+                eval_every=10_000, eval_episodes=1, final_episodes=1, batch_size=4, seq_len=8,
+                d_y=4, d_z=3, fisher_batches=1, overlap_actor_critic=False, threads=1,
+                progress=False)
+    mbac.main(with_preset(mbac.Config, mbac_defaults, env=env, preset="cpu", out=str(out),
+                          **{**tiny, **values}))
     return out
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A finished 100-env-step pendulum-state MBAC run from scratch (d_y 4, d_z 3)."""
+    return train_tiny(tmp_path_factory.mktemp("diagnostics") / "run")
 
 
 def test_without_a_name_the_list_gives_every_diagnostic_with_the_first_line_of_its_docstring(
@@ -171,18 +175,10 @@ def test_balance_support_holds_the_true_cartpole_and_reads_a_real_run(tmp_path, 
     """On a real (tiny) cart-pole run: the true-state LQR holds the pole (the figure does not
     depend on the run), every probe and share is a proper number, the print names each part;
     a task without an upright start (the pendulum) is refused with one error line."""
-    from mbac_dssm.agents.presets import mbac_defaults, with_preset
     from mbac_dssm.diagnostics.balance_support import balance_support
     from mbac_dssm.diagnostics.common import resumed_copy
-    from mbac_dssm.recipes import train_mbac as mbac
 
-    out = tmp_path / "cp"
-    mbac.main(with_preset(mbac.Config, mbac_defaults, env="cartpole-state", preset="cpu",
-                          out=str(out), env_steps=400, init_steps=40, warmup_updates=2,
-                          traj_len=20, collect_every=2, eval_every=10_000, eval_episodes=1,
-                          final_episodes=1, batch_size=4, seq_len=8, d_y=4, d_z=4,
-                          fisher_batches=1, overlap_actor_critic=False, threads=1,
-                          progress=False))
+    out = train_tiny(tmp_path / "cp", "cartpole-state", env_steps=400, d_z=4)
     with resumed_copy(out) as agent:
         r = balance_support(agent, episodes=4, horizon=6)
     assert r["lqr_return"] > 990 and r["lqr_noisy_return"] > 500
