@@ -24,8 +24,8 @@ state, with Gaussian action noise so that the pole wobbles; the run's filter run
 * the critic's mean V(z) on the held states against its mean on the run's own evaluation
   episodes from DMC's start: a critic that never saw a hold values it like anything else.
 
-The run is read from a copy of its folder (it may still be training). Tasks with an
-``upright`` start (the cart-pole) only.
+The run is read from a copy of its folder (it may still be training). State tasks with an
+``upright`` start (``cartpole-state``) only.
 """
 from __future__ import annotations
 
@@ -75,6 +75,9 @@ def balance_support(agent, episodes: int = 20, noise: float = 0.5, horizon: int 
     task = get_task(cfg.env)
     if "upright" not in task.reset_modes:
         raise ValueError(f"{cfg.env} has no upright start (reset modes {list(task.reset_modes)})")
+    if task.pixels:
+        raise ValueError(f"{cfg.env} observes frames: the pole's angle is read from the decoded "
+                         f"observation, so only state tasks (cartpole-state) are supported")
     angles = [i for i, k in enumerate(task.physics_names) if k in ANGLE_NAMES]
     pole, pole_dot = angles[-1], angles[-1] + len(task.physics_names) // 2
     obs_angle = (task.observation_names.index("sin_phi"), task.observation_names.index("cos_phi"))
