@@ -112,9 +112,9 @@ def balance_support(agent, episodes: int = 20, noise: float = 0.5, horizon: int 
     out["probe"] = {k: {"r2": float(1 - error[..., i].pow(2).mean() / scored[:, i].var()),
                         "rmse": float(error[..., i].pow(2).mean().sqrt())}
                     for i, k in enumerate(task.physics_names)}
-    w_all = fit_probe(z, state)
-    on_probe = TensorDictModule(lambda zz: UprightLQR(gain, angles).act(apply_probe(w_all, zz)),
-                                in_keys=["z"], out_keys=["action"])
+    w_all, lqr = fit_probe(z, state), UprightLQR(gain, angles)
+    lqr_probe = lambda zz: lqr.act(apply_probe(w_all, zz))  # noqa: E731 -- the LQR on z's probe
+    on_probe = TensorDictModule(lqr_probe, in_keys=["z"], out_keys=["action"])
     out["lqr_on_probe_returns"] = returns(play_episodes(env, filtered(on_probe), episodes=5,
                                                         max_steps=agent.eval_len))
     env.close()
@@ -140,7 +140,6 @@ def balance_support(agent, episodes: int = 20, noise: float = 0.5, horizon: int 
         with set_exploration_type(ExplorationType.DETERMINISTIC):
             return agent.agent.actor(TensorDict({"z": zz}, zz.shape[:-1]))["action"]
 
-    lqr_probe = lambda zz: UprightLQR(gain, angles).act(apply_probe(w_all, zz))  # noqa: E731
     up = math.cos(math.radians(HELD_DEG))
     out["imagined"] = {}
     for name, policy in (("lqr_on_probe", lqr_probe), ("actor", actor)):
