@@ -80,9 +80,9 @@ class ConstraintMultiplier(nn.Module):
         log_step = -self.nu * klushyn_f(lam, delta, self.tau1, self.tau2) * delta
         log_step = log_step.clamp(-self.max_log_step, self.max_log_step)
         new = lam * torch.exp(log_step)
-        if delta.item() <= 0:  # relaxing toward 1 must not overshoot it
+        if delta.item() <= 0:  # relaxing toward 1 stops at 1 rather than crossing it
             one = torch.ones_like(new)
-            new = torch.minimum(new, one) if lam.item() > 1 else torch.maximum(new, one)
+            new = torch.maximum(new, one) if lam.item() > 1 else torch.minimum(new, one)
         self.value.copy_(new.clamp(*self.bounds))
         return self.value
 
