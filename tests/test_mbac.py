@@ -329,6 +329,15 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
                    if k.startswith(part))
 
     assert moved("bu", "reward_model.") > 1e-5  # loaded, then trained on this run's replay
+    # --freeze-agent: the loaded actor, critic and reward model act as loaded; ψ still learns
+    frozen = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
+                              agent_from=donor_path, agent_from_reward=True, freeze_agent=True,
+                              out=str(tmp_path / "frozen"), **tiny))
+    assert frozen["agent_frozen"] and frozen["updates"] > 0
+    assert max(moved("frozen", part) for part in ("actor.", "critic.", "reward_model.")) == 0.0
+    psi = load_checkpoint(base_path)["world_model"]  # ψ*, loaded and trained under bu
+    own = load_checkpoint(tmp_path / "frozen" / "checkpoint.pt")["world_model"]
+    assert any(not torch.equal(own[k], v) for k, v in psi.items() if k.startswith("transition."))
     # --reward-from: the donor's reward model alone; the actor starts fresh
     summary = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
                                reward_from=donor_path, out=str(tmp_path / "donor-reward"),
@@ -345,6 +354,9 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     with pytest.raises(ConfigError, match="give one"):
         mbac.main(config(env="pendulum-pixels", agent_from=donor_path, agent_from_reward=True,
                          reward_from=donor_path, out=str(tmp_path / "x"), **tiny))
+    with pytest.raises(ConfigError, match="--freeze-agent keeps a loaded agent"):
+        mbac.main(config(env="pendulum-pixels", freeze_agent=True, out=str(tmp_path / "x"),
+                         **tiny))
 
 
 def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does_not():

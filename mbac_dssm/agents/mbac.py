@@ -80,6 +80,13 @@ class MBACConfig(WorldModelTrainingConfig):
     reward_from: str | None = None
     """MBAC checkpoint whose reward model r(z, u) alone is loaded (the actor and critic start
     fresh): the base's reward on the same latent coordinates, e.g. with --freeze transition"""
+    freeze_agent: bool = False
+    """keep the loaded agent (--agent-from: actor and critic, and the reward model with
+    --agent-from-reward) as loaded: no actor-critic step, no reward-model fit; the run trains its
+    world model only, and the loaded actor acts through its filter. Where z keeps the base's
+    coordinates (--freeze transition, KL_z in the initial phase) the base's actor already acts
+    right: in the main job's pixel stage it balanced ~1,000 updates sooner than the trained one
+    (docs/results.md, "Why every pixel stage first falls to 0")"""
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
@@ -197,7 +204,7 @@ class MBACConfig(WorldModelTrainingConfig):
         ("run and budget", "", ("out", "env_steps", "stop_return", "minutes",
                                 "overlap_actor_critic")),
         ("transfer and curriculum", "", ("agent_from", "agent_from_reward", "reward_from",
-                                         "fisher_batches")),
+                                         "freeze_agent", "fisher_batches")),
         ("agent", "reward model r(z, u), actor π(u | z), critic V(z), and how they learn "
          "(§2.4.4, Table B.3)",
          ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance", "reward_bound",
@@ -221,7 +228,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "collect_reset", "actor_objective",
                                                "actor_loc_bound", "reward_from",
                                                "imagine_reward_share", "imagine_transition",
-                                               "stop_return", "overlap_actor_critic")
+                                               "stop_return", "overlap_actor_critic",
+                                               "freeze_agent")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -275,6 +283,9 @@ class MBACConfig(WorldModelTrainingConfig):
         if self.reward_from and self.agent_from_reward:
             raise ConfigError("--reward-from and --agent-from-reward both name the reward model "
                               "to load: give one")
+        if self.freeze_agent and not self.agent_from:
+            raise ConfigError("--freeze-agent keeps a loaded agent as it is: give --agent-from "
+                              "(a fresh actor and critic must train)")
 
 
 def imagination_starts(batch: TensorDictBase, n: int, reward_share: float = 0.0,
@@ -366,8 +377,10 @@ class MBACAgent:
             self._load_agent_parts(load_checkpoint(cfg.reward_from), "--reward-from",
                                    ("reward_model.",))
         self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
-        reward_groups = [{"params": list(self.agent.reward_model.parameters()), "name": "reward",
-                          "base_lr": cfg.lr_model, "lr": cfg.lr_model}]
+        self.agent.reward_model.requires_grad_(not cfg.freeze_agent)
+        reward_groups = [] if cfg.freeze_agent else [
+            {"params": list(self.agent.reward_model.parameters()), "name": "reward",
+             "base_lr": cfg.lr_model, "lr": cfg.lr_model}]
         obs_shape = tuple(self.env.observation_spec[self.obs_key].shape)
         wm = build_world_model_training(cfg, obs_shape, action_spec.shape[-1], self.obs_key,
                                         extra_losses=[self.reward_loss],
@@ -565,6 +578,7 @@ class MBACAgent:
         for it: the actor acts next."""
         batch = self.loader.sample()
         logs = self.model_trainer.step(batch)
+        train_agent = train_agent and not self.cfg.freeze_agent
         if train_agent and self.cfg.overlap_actor_critic:
             starts = self.imagination_starts(batch).get("z")
             if self.worker is None:
@@ -857,5 +871,6 @@ def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> 
         "initial_phase_ended_at": int(agent.rewo.switched_at),
         "init_from": cfg.init_from, "agent_from": cfg.agent_from,
         "reward_from": cfg.reward_from or (cfg.agent_from if cfg.agent_from_reward else None),
+        "agent_frozen": cfg.freeze_agent,
         "standard_episode_env_steps": agent.eval_len * cfg.action_repeat,
     }
