@@ -35,7 +35,8 @@ def test_lambda_relaxes_to_one_once_the_constraint_holds_and_stays(start):
         trace.append(m.step().item())
     assert trace[-1] == pytest.approx(1.0, abs=1e-4)
     # Klushyn's step (clipped to ±0.1 in log λ), not a jump to 1: f = tanh(1/λ − 1), δ = −0.8
-    first = start * torch.exp((torch.tanh(torch.tensor(1 / start - 1)) * 0.8).clamp(-0.1, 0.1))
+    f = torch.tanh(torch.tensor(1 / start - 1))
+    first = start * torch.exp((f * 0.8).clamp(-0.1, 0.1))
     assert trace[0] == pytest.approx(first.item())
     assert sum(v != 1.0 for v in trace) >= 25  # |ln λ| / 0.1 steps: 39 from 50, 29 from 0.05
     # monotone approach from either side, never crossing 1
