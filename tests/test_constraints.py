@@ -1,4 +1,6 @@
 """REWO and the Lagrange multipliers: Klushyn's update, its fixed point, the phase switch."""
+import math
+
 import pytest
 import torch
 
@@ -53,6 +55,18 @@ def test_lambda_fixed_point_is_one_and_the_step_is_clipped():
     big = ConstraintMultiplier(threshold=0.0, nu=1.0, init=1.0, ma_rate=0.0, max_log_step=0.1)
     big.observe(100.0)
     assert big.step().item() == pytest.approx(torch.exp(torch.tensor(0.1)).item())
+
+
+def test_the_lambda_rec_step_flag_caps_each_change_of_log_lambda_rec():
+    from mbac_dssm.agents.world_model_training import (WorldModelTrainingConfig,
+                                                       build_world_model_training)
+
+    cfg = WorldModelTrainingConfig(env="pendulum-state", d_y=4, d_z=3, lambda_rec_step=0.01,
+                                   lambda_rec_init=100.0, zeta_rec=0.0, device="cpu")
+    rewo = build_world_model_training(cfg, (2,), 1, "observation").loss.rewo
+    rewo.update(-1.0)  # meets ζ_rec: the main phase, λ_rec at its initial 100
+    rewo.update(1e4)   # a violation of 10⁴ nats (the average moves by 1 % of it) still moves
+    assert rewo.lambda_rec == pytest.approx(100 * math.exp(0.01))  # log λ_rec by 0.01 at most
 
 
 def test_moving_average_starts_at_the_first_value_then_is_exponential():

@@ -338,6 +338,21 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     psi = load_checkpoint(base_path)["world_model"]  # ψ*, loaded and trained under bu
     own = load_checkpoint(tmp_path / "frozen" / "checkpoint.pt")["world_model"]
     assert any(not torch.equal(own[k], v) for k, v in psi.items() if k.startswith("transition."))
+    # --agent-waits-for-model: the loaded actor and critic act as loaded until λ_rec first
+    # relaxes to 1 in REWO's main phase (never here: ζ_rec cannot be met), the reward model trains
+    held = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
+                            agent_from=donor_path, agent_from_reward=True, zeta_rec=-1e9,
+                            agent_waits_for_model=True, out=str(tmp_path / "held"), **tiny))
+    assert held["agent_trains_from"] == -1
+    assert max(moved("held", part) for part in ("actor.", "critic.")) == 0.0
+    assert moved("held", "reward_model.") > 1e-5
+    # met at the first update and λ_rec starting at 1: they train from the end of the warm-up
+    waited = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
+                              agent_from=donor_path, agent_from_reward=True, zeta_rec=1e9,
+                              lambda_rec_init=1.0, agent_waits_for_model=True,
+                              out=str(tmp_path / "waited"), **tiny))
+    assert waited["agent_trains_from"] == tiny["warmup_updates"]
+    assert min(moved("waited", part) for part in ("actor.", "critic.")) > 1e-5
     # --reward-from: the donor's reward model alone; the actor starts fresh
     summary = mbac.main(config(env="pendulum-pixels-heavy", method="bu", init_from=base_path,
                                reward_from=donor_path, out=str(tmp_path / "donor-reward"),
@@ -357,6 +372,9 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     with pytest.raises(ConfigError, match="--freeze-agent keeps a loaded agent"):
         mbac.main(config(env="pendulum-pixels", freeze_agent=True, out=str(tmp_path / "x"),
                          **tiny))
+    with pytest.raises(ConfigError, match="--agent-waits-for-model holds a loaded agent"):
+        mbac.main(config(env="pendulum-pixels", agent_waits_for_model=True,
+                         out=str(tmp_path / "x"), **tiny))
 
 
 def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does_not():

@@ -87,6 +87,10 @@ class MBACConfig(WorldModelTrainingConfig):
     coordinates (--freeze transition, KL_z in the initial phase) the base's actor already acts
     right: in the main job's pixel stage it balanced ~1,000 updates sooner than the trained one
     (docs/results.md, "Why every pixel stage first falls to 0")"""
+    agent_waits_for_model: bool = False
+    """with --agent-from: the loaded actor and critic act as loaded, with no actor-critic step,
+    until REWO's λ_rec first relaxes to 1 in the main phase (the world model's objective is the
+    ELBO again); from then on they train as usual. The reward model trains throughout"""
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
@@ -204,7 +208,8 @@ class MBACConfig(WorldModelTrainingConfig):
         ("run and budget", "", ("out", "env_steps", "stop_return", "minutes",
                                 "overlap_actor_critic")),
         ("transfer and curriculum", "", ("agent_from", "agent_from_reward", "reward_from",
-                                         "freeze_agent", "fisher_batches")),
+                                         "freeze_agent", "agent_waits_for_model",
+                                         "fisher_batches")),
         ("agent", "reward model r(z, u), actor π(u | z), critic V(z), and how they learn "
          "(§2.4.4, Table B.3)",
          ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance", "reward_bound",
@@ -229,7 +234,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "actor_loc_bound", "reward_from",
                                                "imagine_reward_share", "imagine_transition",
                                                "stop_return", "overlap_actor_critic",
-                                               "freeze_agent")
+                                               "freeze_agent", "agent_waits_for_model")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -286,6 +291,10 @@ class MBACConfig(WorldModelTrainingConfig):
         if self.freeze_agent and not self.agent_from:
             raise ConfigError("--freeze-agent keeps a loaded agent as it is: give --agent-from "
                               "(a fresh actor and critic must train)")
+        if self.agent_waits_for_model and (self.freeze_agent or not self.agent_from):
+            raise ConfigError("--agent-waits-for-model holds a loaded agent until the world model "
+                              "settles: give --agent-from, and not --freeze-agent (which holds "
+                              "it for the whole run)")
 
 
 def imagination_starts(batch: TensorDictBase, n: int, reward_share: float = 0.0,
@@ -414,7 +423,7 @@ class MBACAgent:
         self.replay = make_replay_buffer(self._scratch(), cfg.buffer_size, cfg.seq_len)
         self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
         self.counters = {"updates": 0, "decisions": 0, "episodes": 0, "wall_s": 0.0,
-                         "collected_at": 0}
+                         "collected_at": 0, "agent_trains_from": -1}
         self.evals: list[dict] = []
         self.history: list[dict] = []
         self.logger_state: dict | None = None
@@ -578,7 +587,7 @@ class MBACAgent:
         for it: the actor acts next."""
         batch = self.loader.sample()
         logs = self.model_trainer.step(batch)
-        train_agent = train_agent and not self.cfg.freeze_agent
+        train_agent = train_agent and not self.cfg.freeze_agent and self._agent_may_train()
         if train_agent and self.cfg.overlap_actor_critic:
             starts = self.imagination_starts(batch).get("z")
             if self.worker is None:
@@ -593,6 +602,16 @@ class MBACAgent:
         if self.worker is not None and self.cycle_updates >= self.updates_per_cycle:
             logs.update(self.drain())
         return logs
+
+    def _agent_may_train(self) -> bool:
+        """False while ``agent_waits_for_model`` holds the loaded agent: until REWO's λ_rec
+        first relaxes to 1 in the main phase (the update is kept in ``agent_trains_from``)."""
+        if not self.cfg.agent_waits_for_model:
+            return True
+        if (self.counters["agent_trains_from"] < 0 and not self.rewo.initial_phase
+                and self.rewo.lambda_rec <= 1.0):
+            self.counters["agent_trains_from"] = self.updates
+        return self.counters["agent_trains_from"] >= 0
 
     def _take_back_actor_critic(self) -> None:
         """The worker's actor, critic, trainer and generator into this process (after its
@@ -872,5 +891,7 @@ def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> 
         "init_from": cfg.init_from, "agent_from": cfg.agent_from,
         "reward_from": cfg.reward_from or (cfg.agent_from if cfg.agent_from_reward else None),
         "agent_frozen": cfg.freeze_agent,
+        "agent_trains_from": (agent.counters["agent_trains_from"] if cfg.agent_waits_for_model
+                              else 0),
         "standard_episode_env_steps": agent.eval_len * cfg.action_repeat,
     }

@@ -97,6 +97,8 @@ class WorldModelTrainingConfig:
     """τ2 of Klushyn's update (growth while violated)"""
     ma_rate: float = 0.99
     """α of the constraints' moving averages"""
+    lambda_rec_step: float = 0.1
+    """largest change of log λ_rec per update (Klushyn's step, clipped; docs/method.md)"""
     initial_phase_means: bool = False
     """reconstruct through the latents' means during REWO's initial phase, draws in the main
     phase (docs/method.md)"""
@@ -165,7 +167,7 @@ class WorldModelTrainingConfig:
           "transition_hidden", "init_hidden", "obs_scale", "batch_size", "seq_len", "lr_model",
           "grad_clip", "conv_precision", "mlp_precision")),
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
-         ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate",
+         ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate", "lambda_rec_step",
           "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z")),
         ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
          "that holds ψ near it (§3.2.1)",
@@ -178,7 +180,8 @@ class WorldModelTrainingConfig:
     ADDED_FIELDS: ClassVar[tuple[str, ...]] = ("project", "run_name", "freeze",
                                                 "initial_phase_measurement", "new_lr_scale",
                                                 "action_gain", "action_gain_fixed",
-                                                "init_task_parts", "initial_phase_kl_z")
+                                                "init_task_parts", "initial_phase_kl_z",
+                                                "lambda_rec_step")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {"initial_phase_measurement_every": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the
@@ -191,7 +194,7 @@ class WorldModelTrainingConfig:
         return dict(non_negative=("seed", "grad_clip", "gamma_bu", "nu_bu", "nu_rec",
                                   "lambda_bu_init", "zeta_bu"),
                     positive=("obs_scale", "lr_model", "tau1", "tau2", "lambda_rec_init",
-                              "psi_lr_scale", "new_lr_scale"),
+                              "lambda_rec_step", "psi_lr_scale", "new_lr_scale"),
                     unit=(), open_unit=("ma_rate",))
 
     def validate(self) -> None:
@@ -275,7 +278,7 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
         if cfg.init_task_parts:
             load_task_parts(world_model, base["world_model"])
     rewo = REWO(cfg.zeta_rec, cfg.nu_rec, cfg.lambda_rec_init, tau1=cfg.tau1, tau2=cfg.tau2,
-                ma_rate=cfg.ma_rate).to(cfg.device)
+                ma_rate=cfg.ma_rate, max_log_step=cfg.lambda_rec_step).to(cfg.device)
     loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
                     initial_phase_measurement=cfg.initial_phase_measurement,
                     initial_phase_kl_z=cfg.initial_phase_kl_z)
