@@ -177,3 +177,28 @@ def test_initial_phase_measurement_adds_the_measurement_path_to_the_initial_phas
     out = loss(batch.clone())
     assert "rec_meas" not in out.keys()
     torch.testing.assert_close(out["loss_rec"], out["rec"] * loss.rewo.lambda_rec)
+
+
+def test_noise_ramp_eases_the_switch_from_means_to_draws_linearly():
+    from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
+    from mbac_dssm.objectives import DVBFLoss
+
+    wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(2,), d_y=3, d_z=2))
+    loss = DVBFLoss(wm, REWO(zeta_rec=0.0, lambda_init=10.0), initial_phase_means=True,
+                    noise_ramp_updates=4)
+    assert loss.draw_noise() == 0.0  # the initial phase: means
+    loss.rewo.update(-1.0)  # meets ζ_rec at update 1: the main phase
+    shares = []
+    for _ in range(5):
+        shares.append(loss.draw_noise())
+        loss.rewo.update(-1.0)
+    assert shares == [0.0, 0.25, 0.5, 0.75, 1.0]
+    # a share s draws loc + s·σ·ε: with the same ε, s times the full draw's distance
+    x, u = torch.randn(3, 5, 2), torch.rand(3, 5, 1)
+    torch.manual_seed(0)
+    half = wm.filter(x, u, sample_latents=0.5)
+    torch.manual_seed(0)
+    full = wm.filter(x, u, sample_latents=True)
+    torch.testing.assert_close(half.y - half.y_loc, 0.5 * (full.y - full.y_loc))
+    with pytest.raises(ValueError, match="noise_ramp_updates"):
+        DVBFLoss(wm, REWO(zeta_rec=0.0), noise_ramp_updates=-1)

@@ -110,6 +110,9 @@ class WorldModelTrainingConfig:
     """during REWO's initial phase, also minimise KL_z (the posterior held to the transition's
     prediction, KL_y still off): beside a base's transition it pins z to the base's coordinates,
     which reconstruction alone leaves free (docs/method.md)"""
+    noise_ramp_updates: int = 0
+    """with --initial-phase-means, updates after REWO's switch over which the draws' noise rises
+    from 0 to their standard deviations (0: at once; docs/method.md)"""
     psi_lr_scale: float = 0.1
     """pt / bu: learning-rate scale of ψ during the initial phase"""
     new_lr_scale: float | None = None
@@ -168,7 +171,8 @@ class WorldModelTrainingConfig:
           "grad_clip", "conv_precision", "mlp_precision")),
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
          ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate", "lambda_rec_step",
-          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z")),
+          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
+          "noise_ramp_updates")),
         ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
          "that holds ψ near it (§3.2.1)",
          ("psi_lr_scale", "new_lr_scale", "freeze", "init_task_parts", "action_gain",
@@ -181,7 +185,7 @@ class WorldModelTrainingConfig:
                                                 "initial_phase_measurement", "new_lr_scale",
                                                 "action_gain", "action_gain_fixed",
                                                 "init_task_parts", "initial_phase_kl_z",
-                                                "lambda_rec_step")
+                                                "lambda_rec_step", "noise_ramp_updates")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {"initial_phase_measurement_every": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the
@@ -192,6 +196,7 @@ class WorldModelTrainingConfig:
         in [0, 1] (``unit``) or (0, 1] (``open_unit``); every other integer is at least 1 and
         every float finite (:func:`~mbac_dssm.cli.check_fields`)."""
         return dict(non_negative=("seed", "grad_clip", "gamma_bu", "nu_bu", "nu_rec",
+                                  "noise_ramp_updates",
                                   "lambda_bu_init", "zeta_bu"),
                     positive=("obs_scale", "lr_model", "tau1", "tau2", "lambda_rec_init",
                               "lambda_rec_step", "psi_lr_scale", "new_lr_scale"),
@@ -281,7 +286,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
                 ma_rate=cfg.ma_rate, max_log_step=cfg.lambda_rec_step).to(cfg.device)
     loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
                     initial_phase_measurement=cfg.initial_phase_measurement,
-                    initial_phase_kl_z=cfg.initial_phase_kl_z)
+                    initial_phase_kl_z=cfg.initial_phase_kl_z,
+                    noise_ramp_updates=cfg.noise_ramp_updates)
     loss.set_keys(observation=obs_key)
     curriculum = None
     if cfg.method == "bu":

@@ -274,34 +274,37 @@ class MultiLevelDVBF(nn.Module):
             raise ValueError(f"the initial network needs {k} observations, got {y.shape[-2]}")
         return Gaussian(*self.initial_net(y[..., :k, :].flatten(-2)))
 
-    def filter(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
-               ) -> FilterOutput:
+    def filter(self, x: torch.Tensor, action: torch.Tensor, *,
+               sample_latents: bool | float = True) -> FilterOutput:
         """Posterior over y and z for every step of a ``[B, T]`` batch (fusion DVBF filter).
 
         Args:
             x: observations ``[B, T, *obs_shape]`` (uint8 frames or floats).
             action: ``[B, T, d_u]``, ``action[:, t]`` taken at ``x[:, t]``.
             sample_latents: draw y and z by reparameterisation (training) or take the means
-                (evaluation, deterministic).
+                (evaluation, deterministic); a number in (0, 1) draws with that share of each
+                standard deviation (REWO's switch from means to draws, eased).
         """
         y_loc, y_scale = self.encode(x)
-        y = sample(y_loc, y_scale) if sample_latents else y_loc
+        noise = float(sample_latents)
+        y = sample(y_loc, y_scale * noise) if noise else y_loc
         z_loc, z_scale, z, prior_loc, prior_scale = self.filter_y(y, action,
                                                                   sample_latents=sample_latents)
         return FilterOutput(y_loc, y_scale, y, z_loc, z_scale, z, prior_loc, prior_scale)
 
-    def filter_y(self, y: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True
-                 ) -> LatentFilterOutput:
+    def filter_y(self, y: torch.Tensor, action: torch.Tensor, *,
+                 sample_latents: bool | float = True) -> LatentFilterOutput:
         """The z-level of :meth:`filter` from auxiliary observations ``y`` ``[B, T, d_y]``."""
         meas_loc, meas_scale = self.z_encoder(y)  # q_meas for all steps at once
         z_loc, z_scale = self.initial_state(y)
-        z = sample(z_loc, z_scale) if sample_latents else z_loc
+        noise = float(sample_latents)
+        z = sample(z_loc, z_scale * noise) if noise else z_loc
         locs, scales, zs = [z_loc], [z_scale], [z]
         prior_locs, prior_scales = [torch.zeros_like(z_loc)], [torch.ones_like(z_scale)]
         for t in range(1, y.shape[1]):
             p_loc, p_scale = self.latent_transition(z, action[:, t - 1])
             z_loc, z_scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
-            z = sample(z_loc, z_scale) if sample_latents else z_loc
+            z = sample(z_loc, z_scale * noise) if noise else z_loc
             locs.append(z_loc), scales.append(z_scale), zs.append(z)
             prior_locs.append(p_loc), prior_scales.append(p_scale)
         stack = lambda seq: torch.stack(seq, dim=1)  # noqa: E731
@@ -410,8 +413,8 @@ class MultiLevelDVBF(nn.Module):
         return Report(truth, prediction, prediction - truth)
 
     # -- the loss terms -----------------------------------------------------------------------
-    def elbo(self, x: torch.Tensor, action: torch.Tensor, *, sample_latents: bool = True,
-             measurement_rec: bool = False) -> ELBO:
+    def elbo(self, x: torch.Tensor, action: torch.Tensor, *,
+             sample_latents: bool | float = True, measurement_rec: bool = False) -> ELBO:
         """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step, and the
         posterior latents they were computed on.
 
@@ -419,14 +422,16 @@ class MultiLevelDVBF(nn.Module):
         ``ŷ ~ p(y | z)``, so that it trains ψ too (the initial phase of REWO relies on it). With
         ``p(y | z)`` also serving as the auxiliary reverse model of ``q(y | x)``, ``-(rec + kl_z +
         kl_y)`` is a lower bound of ``log p(x_{1:T} | u_{1:T}) / T`` (docs/method.md).
-        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate).
+        ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate), a
+        number in (0, 1) scales every draw's standard deviation by it (the KLs are unchanged).
         ``measurement_rec=True`` also reconstructs through the measurement alone, ``x → y →
         z ~ q_meas(z | y) → ŷ → x̂`` (:attr:`ELBOTerms.rec_meas`; not part of the bound).
         """
         target = self.preprocess(x)  # once: filter's own preprocess is then a no-op
         out = self.filter(target, action, sample_latents=sample_latents)
         y_hat_loc, y_hat_scale = self.y_decoder(out.z)
-        y_hat = sample(y_hat_loc, y_hat_scale) if sample_latents else y_hat_loc
+        noise = float(sample_latents)
+        y_hat = sample(y_hat_loc, y_hat_scale * noise) if noise else y_hat_loc
         x_loc = self.x_decoder(y_hat)
         rec = gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims)
         rec_meas = (self._measurement_rec(target, out.y, sample_latents)

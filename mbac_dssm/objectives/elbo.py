@@ -56,6 +56,11 @@ class DVBFLoss(LossModule):
             or held by the constraint) ``kl_z`` pins z to the base's coordinates, the ones the
             transition's dynamics define (docs/results.md, "Where the pixel latent space takes
             the base's coordinates"). The main phase weights it as before.
+        noise_ramp_updates: with ``initial_phase_means``, the main phase's draws start with no
+            noise and reach their standard deviations linearly over this many updates after
+            REWO's switch (0: at once). At once, the switch moved a pixel z off a base's
+            coordinates within 40 updates (docs/results.md, "Why every pixel stage first falls
+            to 0").
 
     Example:
         >>> from mbac_dssm.modules import MultiLevelDVBF, WorldModelConfig
@@ -87,13 +92,16 @@ class DVBFLoss(LossModule):
 
     def __init__(self, world_model: MultiLevelDVBF, rewo: REWO, *,
                  initial_phase_means: bool = False, initial_phase_measurement: bool = False,
-                 initial_phase_kl_z: bool = False):
+                 initial_phase_kl_z: bool = False, noise_ramp_updates: int = 0):
         super().__init__()
         self.world_model = world_model
         self.rewo = rewo
         self.initial_phase_means = bool(initial_phase_means)
         self.initial_phase_measurement = bool(initial_phase_measurement)
         self.initial_phase_kl_z = bool(initial_phase_kl_z)
+        if noise_ramp_updates < 0:
+            raise ValueError(f"noise_ramp_updates must be at least 0, got {noise_ramp_updates}")
+        self.noise_ramp_updates = int(noise_ramp_updates)
         if world_model.config.pixels:
             self.set_keys(observation="pixels")
 
@@ -109,8 +117,7 @@ class DVBFLoss(LossModule):
         u = tensordict.get(self.tensor_keys.action)
         initial = self.rewo.initial_phase
         measurement = self.initial_phase_measurement and initial
-        terms, z = self.world_model.elbo(x, u, sample_latents=not (self.initial_phase_means
-                                                                   and initial),
+        terms, z = self.world_model.elbo(x, u, sample_latents=self.draw_noise(),
                                          measurement_rec=measurement)
         tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
@@ -130,6 +137,18 @@ class DVBFLoss(LossModule):
         if measurement:
             out["rec_meas"] = terms.rec_meas.detach()
         return out
+
+    def draw_noise(self) -> float:
+        """The share of each standard deviation in this step's draws: 1, or 0 in REWO's initial
+        phase with ``initial_phase_means``, rising to 1 over ``noise_ramp_updates`` after it."""
+        if not self.initial_phase_means:
+            return 1.0
+        if self.rewo.initial_phase:
+            return 0.0
+        if not self.noise_ramp_updates:
+            return 1.0
+        since = int(self.rewo.updates) - int(self.rewo.switched_at)
+        return min(1.0, since / self.noise_ramp_updates)
 
     def update_constraints(self, loss_td: TensorDictBase) -> bool:
         """Feed this step's reconstruction error to REWO; ``True`` when the main phase begins."""
