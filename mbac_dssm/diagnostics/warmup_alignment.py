@@ -48,6 +48,7 @@ def warmup_rows(cfg: MBACConfig, updates: int, every: int, *, eval_every: int = 
     base_model, _ = world_model_of(cfg.init_from)
     played = alignment_episodes(cfg.env, cfg.action_repeat, episodes=episodes, seed=seed)
     obs_key = "pixels" if "pixels" in played.keys() else "observation"
+    torch.manual_seed(cfg.seed)  # as the recipe does: the run's own initial weights and draws
     agent = MBACAgent(cfg)
     try:
         agent.collect_warmup()
