@@ -670,6 +670,8 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert pixel_cfg["initial_phase_measurement"] and pixel_cfg["initial_phase_kl_z"]
     assert not state["config"]["initial_phase_measurement"]  # the pixel stage's only
     assert not state["config"]["initial_phase_kl_z"]
+    assert (pixel_cfg["noise_ramp_updates"], pixel_cfg["lambda_rec_step"]) == (500, 0.01)
+    assert (state["config"]["noise_ramp_updates"], state["config"]["lambda_rec_step"]) == (0, 0.1)
     assert (state["config"]["collect_every"], pixel_cfg["collect_every"]) == (2, 3)  # --pixel-args
     # the pixel stage ends at its own confirmed balance, evaluated at its own pace
     assert (pixel_cfg["stop_return"], pixel_cfg["eval_every"]) == (800.0, 2000)

@@ -108,6 +108,14 @@ class Config:
     recipe): the frozen transition's prediction pins the fresh frame encoder's latent to the
     state agent's coordinates within a few hundred updates, which reconstruction alone leaves
     free"""
+    noise_ramp_updates: int = 500
+    """the pixel stage's draws reach their standard deviations over this many updates after REWO's
+    initial phase (--noise-ramp-updates of the MBAC recipe): at once, the jump from the means
+    moved the pixel latent off the state agent's coordinates for ~600 updates (docs/results.md,
+    "Why every pixel stage first falls to 0")"""
+    lambda_rec_step: float = 0.01
+    """the pixel stage's largest change of log λ_rec per update (--lambda-rec-step of the MBAC
+    recipe): at 0.1 λ_rec outpaces the 100-update average it is steered by and swings"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     train_mbac.py flags)"""
@@ -126,7 +134,8 @@ class Config:
         ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
           "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "freeze",
-          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z")),
+          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
+          "noise_ramp_updates", "lambda_rec_step")),
         ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
     )
     """the flags' sections in ``--help`` and ``--print-config``"""
@@ -169,6 +178,8 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
                 **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
                    "initial_phase_measurement": cfg.initial_phase_measurement,
                    "initial_phase_kl_z": cfg.initial_phase_kl_z,
+                   "noise_ramp_updates": cfg.noise_ramp_updates,
+                   "lambda_rec_step": cfg.lambda_rec_step,
                    "warmup_updates": cfg.pixel_warmup_updates,
                    **common,
                    "eval_every": cfg.pixel_eval_every, **pixel_only})
@@ -215,7 +226,8 @@ def cli(argv=None) -> dict:
         cfg = parse_config(Config, argv, description=__doc__)
         check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
                                         "pixel_stop_return", "pixel_minutes",
-                                        "pixel_warmup_updates"))
+                                        "pixel_warmup_updates", "noise_ramp_updates"),
+                     positive=("lambda_rec_step",))
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))
