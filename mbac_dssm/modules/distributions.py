@@ -19,9 +19,10 @@ def scale_from_raw(raw: torch.Tensor, min_scale: float) -> torch.Tensor:
     return F.softplus(raw) + min_scale
 
 
-def sample(loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """A reparameterised draw ``loc + scale * eps`` (thesis §2.2.3)."""
-    return loc + scale * torch.randn_like(loc)
+def sample(loc: torch.Tensor, scale: torch.Tensor, share: float = 1.0) -> torch.Tensor:
+    """A reparameterised draw ``loc + share * scale * eps`` (thesis §2.2.3; ``share`` below 1
+    narrows it, REWO's eased switch from the means)."""
+    return loc + (scale if share == 1.0 else share * scale) * torch.randn_like(loc)
 
 
 def kl_diag_gaussians(loc_q: torch.Tensor, scale_q: torch.Tensor, loc_p: torch.Tensor,

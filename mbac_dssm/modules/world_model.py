@@ -287,7 +287,7 @@ class MultiLevelDVBF(nn.Module):
         """
         y_loc, y_scale = self.encode(x)
         noise = float(sample_latents)
-        y = sample(y_loc, y_scale * noise) if noise else y_loc
+        y = sample(y_loc, y_scale, noise) if noise else y_loc
         z_loc, z_scale, z, prior_loc, prior_scale = self.filter_y(y, action,
                                                                   sample_latents=sample_latents)
         return FilterOutput(y_loc, y_scale, y, z_loc, z_scale, z, prior_loc, prior_scale)
@@ -298,13 +298,13 @@ class MultiLevelDVBF(nn.Module):
         meas_loc, meas_scale = self.z_encoder(y)  # q_meas for all steps at once
         z_loc, z_scale = self.initial_state(y)
         noise = float(sample_latents)
-        z = sample(z_loc, z_scale * noise) if noise else z_loc
+        z = sample(z_loc, z_scale, noise) if noise else z_loc
         locs, scales, zs = [z_loc], [z_scale], [z]
         prior_locs, prior_scales = [torch.zeros_like(z_loc)], [torch.ones_like(z_scale)]
         for t in range(1, y.shape[1]):
             p_loc, p_scale = self.latent_transition(z, action[:, t - 1])
             z_loc, z_scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
-            z = sample(z_loc, z_scale * noise) if noise else z_loc
+            z = sample(z_loc, z_scale, noise) if noise else z_loc
             locs.append(z_loc), scales.append(z_scale), zs.append(z)
             prior_locs.append(p_loc), prior_scales.append(p_scale)
         stack = lambda seq: torch.stack(seq, dim=1)  # noqa: E731
@@ -431,7 +431,7 @@ class MultiLevelDVBF(nn.Module):
         out = self.filter(target, action, sample_latents=sample_latents)
         y_hat_loc, y_hat_scale = self.y_decoder(out.z)
         noise = float(sample_latents)
-        y_hat = sample(y_hat_loc, y_hat_scale * noise) if noise else y_hat_loc
+        y_hat = sample(y_hat_loc, y_hat_scale, noise) if noise else y_hat_loc
         x_loc = self.x_decoder(y_hat)
         rec = gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims)
         rec_meas = (self._measurement_rec(target, out.y, sample_latents)
