@@ -111,6 +111,54 @@ def test_a_linear_probe_reads_what_z_holds_linearly_and_nothing_from_noise():
     assert abs(blind["angle"]) < 0.05 and abs(blind["velocity"]) < 0.05
 
 
+def test_precision_by_band_puts_a_filter_error_and_its_action_gap_in_the_band_it_is_in():
+    """A z that reads the angle 2° off only within 8° of upright: that band's angle error is 2°
+    and the others' 0; an actor on the angle (a bang-bang one near the top) moves only there, and
+    an actor that is the base's own gives no gap where z is z_base."""
+    from mbac_dssm.evaluation.metrics import PENDULUM_BANDS, precision_by_band
+
+    theta = torch.linspace(-torch.pi, torch.pi, 2001)[:-1]
+    omega = 3 * torch.sin(5 * theta)
+    z_base = torch.stack([theta.cos(), theta.sin(), omega], -1)
+    up = theta.cos() >= 0.99
+    off = torch.where(up, theta + torch.pi / 90, theta)  # 2° too far, at the top only
+    z = torch.stack([off.cos(), off.sin(), omega], -1)
+    read = lambda zz: torch.atan2(zz[:, 1], zz[:, 0])  # noqa: E731
+    bang = lambda zz: torch.sign(read(zz))[:, None]  # noqa: E731
+    rows = precision_by_band(theta, omega, z, z_base, read, bang, bang)
+    assert [r["cos_band"] for r in rows] == list(PENDULUM_BANDS)
+    assert sum(r["steps"] for r in rows) == theta.numel()
+    swing, edge, top = rows
+    assert top["angle_err_z"] == pytest.approx(2.0, abs=1e-3)
+    for r in rows:
+        assert r["angle_err_z_base"] == pytest.approx(0.0, abs=1e-3)
+        assert r["omega_err_z"] == pytest.approx(r["omega_err_z_base"], abs=1e-6)  # ω is exact
+    assert swing["angle_err_z"] == pytest.approx(0.0, abs=1e-3)
+    assert edge["angle_err_z"] == pytest.approx(0.0, abs=1e-3)
+    # the bang-bang actor flips on the top's steps between 0° and −2° (2 of the band's ±8.1°)
+    assert 0.2 < top["action_gap_base"] < 0.3
+    assert swing["action_gap_base"] == edge["action_gap_base"] == 0.0
+
+
+def test_catch_precision_of_a_run_against_itself_finds_no_gap(tiny_run, capsys):
+    """catch_precision on a real run with its own checkpoint as the base: both filters read the
+    same observations, so every band's errors agree and neither actor moves."""
+    main(["catch_precision", str(tiny_run), "--base", str(tiny_run / "checkpoint.pt"),
+          "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert "2 episodes of its policy from DMC's start" in out
+    rows = [line.split() for line in out.splitlines() if line.strip().startswith("[")]
+    assert len(rows) == 3
+    for row in rows:
+        if row[2] == "0":
+            continue
+        z, zb = row[3], row[5]
+        assert z == zb and row[6] == row[8]  # angle and ω errors equal from z and z_base
+        assert row[-2:] == ["0.000", "0.000"]
+    with pytest.raises(SystemExit, match="names no base"):
+        main(["catch_precision", str(tiny_run)])
+
+
 def test_the_latent_probe_reads_the_runs_replay_as_its_trajectories(tiny_run, capsys):
     """latent_probe on a real run: the replay comes back as the run's whole trajectories in order
     (each one episode, steps 0..T-1), and a probe R² for each of the task's hidden quantities."""

@@ -120,6 +120,32 @@ def alignment_episodes(env_name: str, action_repeat: int | None, *, episodes: in
         env.close()
 
 
+def state_base_of(checkpoint: str | Path, ckpt: dict, base: str | Path | None = None, *,
+                  gain: torch.Tensor | None = None) -> tuple[MultiLevelDVBF, dict[str, Any]]:
+    """The state model (and its checkpoint) that a run's z is measured against: ``base``, or the
+    run's ``init_from``, followed through pixel bases to the state model their own ψ came from
+    (the heavy pendulum from the curriculum's pixel stage: that stage's z is its state base's).
+    With the run's learnt action ``gain``, the base reads ``gain ⊙ u`` as well, so that its z
+    follows the target's body.
+
+    Raises:
+        ValueError: the run names no base and none is given, or a pixel base has no state base.
+    """
+    base = base or ckpt["config"].get("init_from")
+    if not base:
+        raise ValueError(f"{checkpoint} names no base (--init-from): pass one")
+    base_model, base_ckpt = world_model_of(base)
+    while base_model.config.pixels:  # a pixel base: the state model its own ψ came from
+        parent = base_ckpt.get("config", {}).get("init_from")
+        if not parent:
+            raise ValueError(f"{base} is a pixel model with no state base (--init-from) of its "
+                             f"own: pass a state-task checkpoint as the base")
+        base, (base_model, base_ckpt) = parent, world_model_of(parent)
+    if gain is not None and base_model.action_gain() is None:
+        base_model = with_action_gain(base_model, gain)
+    return base_model, base_ckpt
+
+
 def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *,
                        episodes: int = 8, steps: int = 100, seed: int = 1) -> dict[str, float]:
     """:func:`~mbac_dssm.evaluation.metrics.latent_alignment` of a run's world model
@@ -136,19 +162,7 @@ def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *
     """
     model, ckpt = world_model_of(checkpoint)
     cfg = ckpt["config"]
-    base = base or cfg.get("init_from")
-    if not base:
-        raise ValueError(f"{checkpoint} names no base (--init-from): pass one")
-    base_model, base_ckpt = world_model_of(base)
-    while base_model.config.pixels:  # a pixel base: the state model its own ψ came from
-        parent = base_ckpt.get("config", {}).get("init_from")
-        if not parent:
-            raise ValueError(f"{base} is a pixel model with no state base (--init-from) of its "
-                             f"own: pass a state-task checkpoint as the base")
-        base, (base_model, base_ckpt) = parent, world_model_of(parent)
-    gain = model.action_gain()
-    if gain is not None and base_model.action_gain() is None:
-        base_model = with_action_gain(base_model, gain)
+    base_model, _ = state_base_of(checkpoint, ckpt, base, gain=model.action_gain())
     played = alignment_episodes(cfg["env"], cfg.get("action_repeat"), episodes=episodes,
                                 steps=steps, seed=seed)
     obs_key = "pixels" if "pixels" in played.keys() else "observation"

@@ -7,7 +7,7 @@ inspect is what the run does; the figures they printed stand in ``docs/results.m
 measures speed against an alternative is in ``benchmarks/``.)
 """
 
-NAMES = ("action_gain_fit", "balance_support", "critic_values", "fusion_weight", "imagination_support",
-         "latent_probe", "policy_bands", "swingup_reference", "transfer_alignment",
-         "warmup_alignment")
+NAMES = ("action_gain_fit", "balance_support", "catch_precision", "critic_values", "fusion_weight",
+         "imagination_support", "latent_probe", "policy_bands", "swingup_reference",
+         "transfer_alignment", "warmup_alignment")
 """the diagnostics, one module of this package each"""

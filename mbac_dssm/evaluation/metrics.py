@@ -2,6 +2,8 @@
 and, for a pendulum-state agent, its world model's accuracy by angle band in played episodes."""
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from tensordict import TensorDictBase
 
@@ -244,6 +246,49 @@ def observed_angle(obs: torch.Tensor, domain: str) -> torch.Tensor:
     if domain == "pendulum":
         return _angle(obs)
     return torch.atan2(obs[..., 1], obs[..., 2])
+
+
+@torch.no_grad()
+def precision_by_band(theta: torch.Tensor, omega: torch.Tensor, z: torch.Tensor,
+                      z_base: torch.Tensor, read_angle: Callable[[torch.Tensor], torch.Tensor],
+                      act_run: Callable[[torch.Tensor], torch.Tensor],
+                      act_base: Callable[[torch.Tensor], torch.Tensor], *,
+                      bands: tuple[tuple[float, float], ...] = PENDULUM_BANDS) -> list[dict]:
+    """Where a catch is decided, does a transferred run's z carry what its base's z carries?
+
+    On the same steps, ``z`` is the run's filter (e.g. from frames) and ``z_base`` its state
+    base's (from the true angles). Per band of cos θ (θ = 0 upright): the steps in it; the angle
+    the base's decoder reads (``read_angle``) from either, as mean |error| in degrees; the angular
+    velocity a probe z_base → ω (least squares on all steps) reads from either, as mean |error|
+    in rad/s; how far the base's actor moves when it reads z instead of z_base,
+    ``|a_base(z) − a_base(z_base)|`` (what the filter alone changes); and how far the run's actor
+    on z is from the base's on z_base. A base actor that is precise at the top and a filter that
+    is not give a large gap in the upright band and none below.
+
+    Args:
+        theta, omega: ``[N]`` the true angle and angular velocity.
+        z, z_base: ``[N, d_z]``.
+        act_run, act_base: deterministic actors, ``[N, d_z] → [N, d_u]``.
+    """
+    one = lambda x: torch.cat([x.double(), torch.ones(x.shape[0], 1, dtype=torch.float64)], 1)  # noqa: E731
+    probe = fit_linear_probe(z_base, omega.reshape(-1, 1))
+    deg = 180.0 / torch.pi
+    read = {"z": (read_angle(z), (one(z) @ probe).squeeze(-1)),
+            "z_base": (read_angle(z_base), (one(z_base) @ probe).squeeze(-1))}
+    a_base_zb = act_base(z_base)
+    gap_base, gap_run = (act_base(z) - a_base_zb).abs(), (act_run(z) - a_base_zb).abs()
+    cos, rows = theta.cos(), []
+    for lo, hi in bands:
+        m = (cos >= lo) & (cos < hi)
+        row = {"cos_band": (lo, hi), "steps": int(m.sum())}
+        if m.any():
+            for name, (angle, w) in read.items():
+                row[f"angle_err_{name}"] = float(_wrap(angle[m] - theta[m]).abs().mean() * deg)
+                row[f"omega_err_{name}"] = float((w[m] - omega[m].double()).abs().mean())
+            row["action_gap_base"] = float(gap_base[m].mean())
+            row["action_gap_run"] = float(gap_run[m].mean())
+        rows.append(row)
+    return rows
 
 
 def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
