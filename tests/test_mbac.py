@@ -672,6 +672,8 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert not state["config"]["initial_phase_kl_z"]
     assert (pixel_cfg["noise_ramp_updates"], pixel_cfg["lambda_rec_step"]) == (500, 0.01)
     assert (state["config"]["noise_ramp_updates"], state["config"]["lambda_rec_step"]) == (0, 0.1)
+    # a quarter of the pixel stage's imagination starts drawn by reward, as the state preset's
+    assert pixel_cfg["imagine_reward_share"] == state["config"]["imagine_reward_share"] == 0.25
     assert (state["config"]["collect_every"], pixel_cfg["collect_every"]) == (2, 3)  # --pixel-args
     # the pixel stage ends at its own confirmed balance, evaluated at its own pace
     assert (pixel_cfg["stop_return"], pixel_cfg["eval_every"]) == (800.0, 2000)

@@ -116,6 +116,11 @@ class Config:
     lambda_rec_step: float = 0.01
     """the pixel stage's largest change of log λ_rec per update (--lambda-rec-step of the MBAC
     recipe): at 0.1 λ_rec outpaces the 100-update average it is steered by and swings"""
+    pixel_imagine_reward_share: float = 0.25
+    """the share of the pixel stage's imagination starts drawn in proportion to the replayed
+    reward (--imagine-reward-share of the MBAC recipe; the state preset's as well): the few
+    rewarded decisions of the pixel replay then start a quarter of the imagined rollouts, and the
+    carried-over agent relearns the catch in fewer updates (docs/results.md, "The levers")"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     train_mbac.py flags)"""
@@ -135,7 +140,7 @@ class Config:
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
           "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "freeze",
           "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
-          "noise_ramp_updates", "lambda_rec_step")),
+          "noise_ramp_updates", "lambda_rec_step", "pixel_imagine_reward_share")),
         ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
     )
     """the flags' sections in ``--help`` and ``--print-config``"""
@@ -180,6 +185,7 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
                    "initial_phase_kl_z": cfg.initial_phase_kl_z,
                    "noise_ramp_updates": cfg.noise_ramp_updates,
                    "lambda_rec_step": cfg.lambda_rec_step,
+                   "imagine_reward_share": cfg.pixel_imagine_reward_share,
                    "warmup_updates": cfg.pixel_warmup_updates,
                    **common,
                    "eval_every": cfg.pixel_eval_every, **pixel_only})
@@ -227,7 +233,7 @@ def cli(argv=None) -> dict:
         check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
                                         "pixel_stop_return", "pixel_minutes",
                                         "pixel_warmup_updates", "noise_ramp_updates"),
-                     positive=("lambda_rec_step",))
+                     positive=("lambda_rec_step",), unit=("pixel_imagine_reward_share",))
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))
