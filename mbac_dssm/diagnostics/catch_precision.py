@@ -8,9 +8,9 @@ true cos θ, sin θ; the base is the run's ``--init-from``, followed to the stat
 ``--base``), and prints :func:`mbac_dssm.evaluation.metrics.precision_by_band` in bands of cos θ:
 the angle and angular velocity each z carries, and how far the base's actor moves when it reads
 the run's z instead of its own (``a_base(z) − a_base(z_base)``), beside the run's actor on its z.
-A state base that catches the pole from every start and a pixel agent that spins through the top
-from some differ here: in the upright band a filter error of a degree or two flips a base actor
-that is precise at the top. The base must be an MBAC run (its actor is read).
+A base actor that is near bang-bang at the top flips on a filter error of a degree or two there,
+so a large gap in the upright band says the carried-over actor cannot act on the run's z as it is
+and must relearn the catch. The base must be an MBAC run (its actor is read).
 """
 from __future__ import annotations
 
