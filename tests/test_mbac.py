@@ -674,6 +674,10 @@ def test_curriculum_trains_a_state_base_then_pixels_from_it_and_reuses_finished_
     assert (state["config"]["noise_ramp_updates"], state["config"]["lambda_rec_step"]) == (0, 0.1)
     # a quarter of the pixel stage's imagination starts drawn by reward, as the state preset's
     assert pixel_cfg["imagine_reward_share"] == state["config"]["imagine_reward_share"] == 0.25
+    # the stop check's episodes: --stage-args (here 1) override the pixel stage's 20 as well
+    assert pixel_cfg["final_episodes"] == state["config"]["final_episodes"] == 1
+    values = curriculum.pixel_stage_values(curriculum.Config(), "base.pt", "n", {}, {})
+    assert values["final_episodes"] == 20
     assert (state["config"]["collect_every"], pixel_cfg["collect_every"]) == (2, 3)  # --pixel-args
     # the pixel stage ends at its own confirmed balance, evaluated at its own pace
     assert (pixel_cfg["stop_return"], pixel_cfg["eval_every"]) == (800.0, 2000)

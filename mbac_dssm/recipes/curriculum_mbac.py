@@ -121,6 +121,11 @@ class Config:
     reward (--imagine-reward-share of the MBAC recipe; the state preset's as well): the few
     rewarded decisions of the pixel replay then start a quarter of the imagined rollouts, and the
     carried-over agent relearns the catch in fewer updates (docs/results.md, "The levers")"""
+    pixel_check_episodes: int = 20
+    """episodes of the pixel stage's stop check and of its final evaluation (--final-episodes of
+    the MBAC recipe; 10 in the state stage): over 10, with returns spread by ~100 over starts, a
+    check at 800 stopped stages on a lucky draw, their finals 38-145 lower (docs/results.md, "The
+    levers")"""
     stage_args: str = ""
     """further MBAC flags for both stages, e.g. "--init-steps 1000 --eval-every 4000" (the
     train_mbac.py flags)"""
@@ -140,7 +145,8 @@ class Config:
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
           "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "freeze",
           "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
-          "noise_ramp_updates", "lambda_rec_step", "pixel_imagine_reward_share")),
+          "noise_ramp_updates", "lambda_rec_step", "pixel_imagine_reward_share",
+          "pixel_check_episodes")),
         ("stage flags", "further MBAC flags for the stages", ("stage_args", "pixel_args")),
     )
     """the flags' sections in ``--help`` and ``--print-config``"""
@@ -186,6 +192,7 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
                    "noise_ramp_updates": cfg.noise_ramp_updates,
                    "lambda_rec_step": cfg.lambda_rec_step,
                    "imagine_reward_share": cfg.pixel_imagine_reward_share,
+                   "final_episodes": cfg.pixel_check_episodes,
                    "warmup_updates": cfg.pixel_warmup_updates,
                    **common,
                    "eval_every": cfg.pixel_eval_every, **pixel_only})
