@@ -120,8 +120,9 @@ def alignment_episodes(env_name: str, action_repeat: int | None, *, episodes: in
         env.close()
 
 
-def state_base_of(checkpoint: str | Path, ckpt: dict, base: str | Path | None = None, *,
-                  gain: torch.Tensor | None = None) -> tuple[MultiLevelDVBF, dict[str, Any]]:
+def state_base_of(checkpoint: str | Path, init_from: str | None,
+                  base: str | Path | None = None, *, gain: torch.Tensor | None = None
+                  ) -> tuple[MultiLevelDVBF, dict[str, Any]]:
     """The state model (and its checkpoint) that a run's z is measured against: ``base``, or the
     run's ``init_from``, followed through pixel bases to the state model their own ψ came from
     (the heavy pendulum from the curriculum's pixel stage: that stage's z is its state base's).
@@ -131,7 +132,7 @@ def state_base_of(checkpoint: str | Path, ckpt: dict, base: str | Path | None = 
     Raises:
         ValueError: the run names no base and none is given, or a pixel base has no state base.
     """
-    base = base or ckpt["config"].get("init_from")
+    base = base or init_from
     if not base:
         raise ValueError(f"{checkpoint} names no base (--init-from): pass one")
     base_model, base_ckpt = world_model_of(base)
@@ -162,7 +163,8 @@ def transfer_alignment(checkpoint: str | Path, base: str | Path | None = None, *
     """
     model, ckpt = world_model_of(checkpoint)
     cfg = ckpt["config"]
-    base_model, _ = state_base_of(checkpoint, ckpt, base, gain=model.action_gain())
+    base_model, _ = state_base_of(checkpoint, cfg.get("init_from"), base,
+                                  gain=model.action_gain())
     played = alignment_episodes(cfg["env"], cfg.get("action_repeat"), episodes=episodes,
                                 steps=steps, seed=seed)
     obs_key = "pixels" if "pixels" in played.keys() else "observation"

@@ -56,9 +56,8 @@ def main(argv: list[str] | None = None) -> None:
         if not agent.cfg.env.startswith("pendulum"):
             raise SystemExit(f"error: catch_precision reads a pendulum's state, not "
                              f"{agent.cfg.env}")
-        ckpt = {"config": {"init_from": agent.cfg.init_from}}
         try:
-            base_model, base_ckpt = state_base_of(args.run, ckpt, args.base,
+            base_model, base_ckpt = state_base_of(args.run, agent.cfg.init_from, args.base,
                                                   gain=agent.world_model.action_gain())
         except ValueError as error:
             raise SystemExit(f"error: {error}") from None
