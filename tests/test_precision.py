@@ -39,3 +39,29 @@ def test_precision_choices_are_checked_and_auto_follows_the_hardware():
         resolve_precision("half")
     with pytest.raises(ValueError, match="unknown precision"):
         set_mlp_precision(torch.nn.Linear(2, 2), "fp8")
+
+
+def test_adam_takes_the_fused_kernel_and_makes_torchs_default_update():
+    from mbac_dssm.agents.world_model_training import adam
+
+    torch.manual_seed(0)
+    nets = [torch.nn.Sequential(torch.nn.Linear(5, 7), torch.nn.Tanh(), torch.nn.Linear(7, 2))
+            for _ in range(2)]
+    nets[1].load_state_dict(nets[0].state_dict())
+    groups = [{"params": list(nets[0][0].parameters()), "lr": 1e-2},
+              {"params": list(nets[0][2].parameters()), "lr": 3e-3}]
+    fused = adam(groups)
+    plain = torch.optim.Adam([{"params": list(nets[1][0].parameters()), "lr": 1e-2},
+                              {"params": list(nets[1][2].parameters()), "lr": 3e-3}])
+    assert all(g["fused"] for g in fused.param_groups) and not plain.param_groups[0]["fused"]
+    x, y = torch.randn(32, 5), torch.randn(32, 2)
+    for _ in range(20):
+        for net, opt in zip(nets, (fused, plain)):
+            opt.zero_grad()
+            torch.nn.functional.mse_loss(net(x), y).backward()
+            opt.step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters()):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(nets[0][0].weight, nets[0][0].weight.new_zeros(7, 5))
+    integer = torch.nn.Parameter(torch.zeros(3, dtype=torch.int64), requires_grad=False)
+    assert not adam([integer]).param_groups[0]["fused"]  # falls back where fusing cannot

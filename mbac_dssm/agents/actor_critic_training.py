@@ -6,7 +6,7 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.objectives import LossModule, SoftUpdate
 
-from mbac_dssm.agents.world_model_training import NonFiniteLossError
+from mbac_dssm.agents.world_model_training import NonFiniteLossError, adam
 
 
 def imagination_prefixes(loss: LossModule) -> tuple[str, ...]:
@@ -43,8 +43,8 @@ class ActorCriticTrainer:
         self.loss = loss
         self.actor_params = list(loss.actor_network.parameters())
         self.critic_params = list(loss.value_network_params.values(True, True))
-        self.actor_opt = torch.optim.Adam(self.actor_params, lr=lr_actor)
-        self.critic_opt = torch.optim.Adam(self.critic_params, lr=lr_critic)
+        self.actor_opt = adam(self.actor_params, lr=lr_actor)
+        self.critic_opt = adam(self.critic_params, lr=lr_critic)
         self.grad_clip = float(grad_clip)
         self.target_update = SoftUpdate(loss, tau=target_tau)
         self.updates = 0

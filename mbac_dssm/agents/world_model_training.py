@@ -315,10 +315,21 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     for group in groups:
         group["params"] = [p for p in group["params"] if p.requires_grad]
     groups = [g for g in groups if g["params"]]
-    optimizer = torch.optim.Adam([*groups, *extra_param_groups])
+    optimizer = adam([*groups, *extra_param_groups])
     trainer = WorldModelTrainer(loss, optimizer, curriculum=curriculum, extra_losses=extra_losses,
                                 grad_clip=cfg.grad_clip or None)
     return WorldModelTraining(world_model, loss, curriculum, trainer, base)
+
+
+def adam(params, **kwargs) -> torch.optim.Adam:
+    """``torch.optim.Adam`` with its fused kernel (one kernel per step for all tensors; on a CPU,
+    torch's default is a loop of ~10 small ops per tensor) where every parameter allows it:
+    floating point, on a device with fused kernels. The same update up to rounding."""
+    groups = list(params)
+    tensors = [p for g in groups for p in (g["params"] if isinstance(g, dict) else [g])]
+    fused = bool(tensors) and all(
+        p.is_floating_point() and p.device.type in ("cpu", "cuda") for p in tensors)
+    return torch.optim.Adam(groups, fused=fused or None, **kwargs)
 
 
 def transfer_payload_of(world_model: MultiLevelDVBF, loader, obs_key: str, batches: int
