@@ -10,6 +10,8 @@ share the actor-critic adds). Ratios are against the serial run of the same env 
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/overlap_actor_critic.py
     MUJOCO_GL=egl .venv/bin/python benchmarks/overlap_actor_critic.py --envs pendulum-state
+    MUJOCO_GL=egl .venv/bin/python benchmarks/overlap_actor_critic.py --envs pendulum-state \
+        --set '{"vector_hidden": [256, 256]}'   # any MBACConfig fields over the preset's
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ CONFIGS = {"serial, 2 threads": (False, 0), "serial, 1 thread": (False, 1),
            "overlapped, 1 + 1 threads": (True, 1), "overlapped, 2 + 1 threads": (True, 0)}
 
 
-def measure(env: str, overlap: bool, threads: int, updates: int) -> dict:
+def measure(env: str, overlap: bool, threads: int, updates: int, overrides: dict) -> dict:
     from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
     from mbac_dssm.agents.presets import mbac_defaults, with_preset
 
@@ -36,7 +38,8 @@ def measure(env: str, overlap: bool, threads: int, updates: int) -> dict:
     torch.manual_seed(0)
     cfg = with_preset(MBACConfig, mbac_defaults, env=env, device="cpu", progress=False,
                       out=f"/tmp/overlap-bench/{env}-{time.time_ns()}", buffer_size=20_000,
-                      overlap_actor_critic=overlap, warmup_updates=0, collect_every=10**6)
+                      overlap_actor_critic=overlap, warmup_updates=0, collect_every=10**6,
+                      **{k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()})
     agent = MBACAgent(cfg)
     while agent.counters["decisions"] < 4 * cfg.traj_len:
         agent.add_trajectory(agent.warmup_env.rollout(cfg.traj_len, policy=agent.random_policy,
@@ -61,11 +64,14 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["pendulum-state", "pendulum-pixels"])
     parser.add_argument("--updates", type=int, default=40, help="timed updates of each kind")
+    parser.add_argument("--set", default="{}", metavar="JSON",
+                        help='MBACConfig fields over the preset\'s, e.g. \'{"batch_size": 32}\'')
     parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    overrides = json.loads(args.set)
     if args.one:
         env, overlap, threads = args.one
-        print(json.dumps(measure(env, overlap == "1", int(threads), args.updates)))
+        print(json.dumps(measure(env, overlap == "1", int(threads), args.updates, overrides)))
         return
     print("| env | configuration | main threads | update (ms) | world-model step alone (ms) | "
           "speed-up vs serial on both cores |")
@@ -74,7 +80,8 @@ def main() -> None:
         base = None
         for name, (overlap, threads) in CONFIGS.items():
             out = subprocess.run([sys.executable, __file__, "--updates", str(args.updates),
-                                  "--one", env, str(int(overlap)), str(threads)],
+                                  "--set", args.set, "--one", env, str(int(overlap)),
+                                  str(threads)],
                                  capture_output=True, text=True)
             if out.returncode != 0:
                 raise SystemExit(f"{env} {name} failed:\n{out.stderr[-3000:]}")
