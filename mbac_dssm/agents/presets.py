@@ -107,10 +107,13 @@ MBAC_PRESETS: dict[tuple[str, str], dict] = {
     # model's on the second core, and evaluations every 4k env steps (a stop at --stop-return
     # comes within 1k updates of the balance), and a quarter of the imagination starts drawn in
     # proportion to the replayed reward (the balance in fewer updates)
+    # and an angle encoder / decoder of 128 (the vector widths are the state task's own, not
+    # ψ: the transfer is unchanged; the world-model step, the overlapped update's slower half,
+    # then costs about what the actor-critic step does)
     ("pendulum-state", "cpu"): dict(_MBAC_CPU, **_CPU_AGENT, batch_size=64, warmup_updates=1000,
                                     env_steps=100_000, eval_every=4000, collect_every=50,
                                     overlap_actor_critic=True, obs_scale=0.05, zeta_rec=-3.08,
-                                    imagine_reward_share=0.25),
+                                    imagine_reward_share=0.25, vector_hidden=(128, 128)),
 }
 MBAC_PRESETS[("pendulum-pixels-heavy", "full")] = MBAC_PRESETS[("pendulum-pixels", "full")]
 MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels", "cpu")]
@@ -122,7 +125,8 @@ _CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250)
 MBAC_PRESETS[("cartpole-state", "full")] = dict(MBAC_PRESETS[("pendulum-state", "full")],
                                                 action_repeat=8)
 MBAC_PRESETS[("cartpole-state", "cpu")] = dict(MBAC_PRESETS[("pendulum-state", "cpu")],
-                                               **_CARTPOLE_LOOP, zeta_rec=-4.62)
+                                               **_CARTPOLE_LOOP, zeta_rec=-4.62,
+                                               vector_hidden=_CPU_WM_WIDTHS["vector_hidden"])
 MBAC_PRESETS[("cartpole-pixels", "full")] = dict(_MBAC_FULL, action_repeat=8)
 MBAC_PRESETS[("cartpole-pixels", "cpu")] = dict(MBAC_PRESETS[("pendulum-pixels", "cpu")],
                                                 **_CARTPOLE_LOOP)
