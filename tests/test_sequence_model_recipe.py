@@ -111,17 +111,19 @@ def test_a_nan_loss_stops_training_with_a_message_and_leaves_weights_alone():
 
 
 @pytest.mark.slow
-def test_pendulum_state_model_learns_the_hidden_velocity_in_1500_updates(tmp_path):
+def test_pendulum_state_model_learns_the_hidden_velocity_in_2000_updates(tmp_path):
     """A real (small) training run: the linear probe must find the velocity the model inferred,
     and open-loop prediction must beat the naive predictor clearly. Bounded by updates, not
-    minutes (about one on two idle cores): a busy machine must not change what is learnt."""
+    minutes (about one on two idle cores): a busy machine must not change what is learnt.
+    2,000 updates, not 1,500: at 1,500 the probe sat at its bar on one CPU kind (another ISA sums
+    floats in another order, so the run differs), well above it at 2,000 (docs/results.md)."""
     data = tmp_path / "pend"
     collect_dataset("pendulum-state", episodes=300, steps=50, out=data, seed=0, progress=False)
     summary = seq.main(config(env="pendulum-state", data=str(data), out=str(tmp_path / "r"),
-                                  updates=1500, batch_size=32, seq_len=32,
+                                  updates=2000, batch_size=32, seq_len=32,
                                   val_every=10_000, log_every=100, fisher_batches=1,
                                   progress=False, ma_rate=0.95))
-    assert summary["updates"] == 1500 and summary["probe_r2"]["velocity"] > 0.5, summary
+    assert summary["updates"] == 2000 and summary["probe_r2"]["velocity"] > 0.5, summary
     assert summary["mse30"] < 0.5 * summary["mse30_naive"], summary
 
 
