@@ -253,6 +253,14 @@ def test_eta_sums_the_warmup_the_cycles_and_the_evaluations_left_at_their_measur
     now[0] = 7.0
     work.cycle_done()
     assert work.cycle_seconds() == pytest.approx(3.5)
+    # REWO's initial phase ends: its dearer cycles leave the pace, which is measured anew
+    agent.rewo._initial_phase.fill_(False)
+    now[0] = 9.0
+    work.cycle_done()
+    assert work.cycle_seconds() == pytest.approx(cycle)  # one point: the parts' cost again
+    now[0] = 10.0
+    work.cycle_done()
+    assert work.cycle_seconds() == pytest.approx(1.0)
     agent.close()
 
 

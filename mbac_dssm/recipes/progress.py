@@ -9,7 +9,9 @@ work as it happens and sums what is left:
 
 * the world-model warm-up updates left, at the recent seconds per warm-up update;
 * the collect cycles left (``--collect-every`` updates and one trajectory each), at the main
-  loop's own pace once it has run a few cycles, and before that at the cost of a world-model
+  loop's own pace once it has run a few cycles in REWO's main phase (an update of the initial
+  phase costs more: the pixel stage's reconstructs through the measurement too, and the pace
+  is measured anew when the phase ends), and before that at the cost of a world-model
   step in REWO's main phase plus an actor-critic step, timed once on copies of the trainers
   (:meth:`~mbac_dssm.agents.mbac.MBACAgent.time_update_parts`), plus the trajectory's decisions;
 * the periodic evaluations left and the final one, at the seconds per evaluated decision.
@@ -57,13 +59,16 @@ class WorkClock:
         self.parts: dict[str, float] = {}
         """seconds of one world-model step (REWO's main phase) and one actor-critic step"""
         self.warmup_update = math.nan
-        """recent seconds per world-model warm-up update"""
+        """recent seconds per world-model warm-up update (measured anew when REWO's initial
+        phase ends)"""
+        self._warmup_phase: bool | None = None  # REWO's initial phase while it was measured
         self.decision = math.nan
         """seconds per collected decision (env step and acting)"""
         self.eval_decision = math.nan
         """seconds per evaluated decision (the evaluations' own pace)"""
         self._last = None  # (clock, updates) at the last warm-up update
         self._cycles: collections.deque[tuple[float, int]] = collections.deque(maxlen=window + 1)
+        self._cycles_phase: bool | None = None  # REWO's initial phase over the cycles measured
         self._eval_seconds = 0.0  # evaluation time so far, kept out of the main loop's pace
 
     # -- measuring -----------------------------------------------------------------------------
@@ -73,6 +78,9 @@ class WorkClock:
 
     def warmup_updated(self) -> None:
         now, n = self.clock(), self.agent.updates
+        phase = bool(self.agent.rewo.initial_phase)
+        if phase != self._warmup_phase:
+            self.warmup_update, self._warmup_phase = math.nan, phase
         if self._last is not None and n > self._last[1]:
             seconds = (now - self._last[0]) / (n - self._last[1])
             rate = 2.0 / (self.window + 1)  # an exponential average over ~window updates
@@ -88,7 +96,13 @@ class WorkClock:
 
     def cycle_done(self) -> None:
         """A main-loop collect cycle ended (its updates and its trajectory); called once at the
-        main loop's start too, where the first cycle's time begins."""
+        main loop's start too, where the first cycle's time begins. The cycles of REWO's initial
+        phase are dropped from the pace once it ends: its updates cost more than the main
+        phase's, which is where the run spends the rest of its cycles."""
+        phase = bool(self.agent.rewo.initial_phase)
+        if phase != self._cycles_phase:
+            self._cycles.clear()
+            self._cycles_phase = phase
         self._cycles.append((self.clock() - self._eval_seconds, self.agent.updates))
 
     def evaluated(self, seconds: float, decisions: int) -> None:
@@ -105,7 +119,7 @@ class WorkClock:
             (t0, _), (t1, _) = self._cycles[0], self._cycles[-1]
             return (t1 - t0) / (len(self._cycles) - 1)
         world_model = self.parts.get("world_model", math.nan)
-        if not agent.rewo.initial_phase and not math.isnan(self.warmup_update):
+        if self._warmup_phase is False and not math.isnan(self.warmup_update):
             world_model = self.warmup_update  # measured in REWO's main phase: this run's own
         update = world_model + self.parts.get("actor_critic", math.nan)
         decision = 0.0 if math.isnan(self.decision) else self.decision
