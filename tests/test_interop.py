@@ -196,13 +196,42 @@ def test_online_filter_primer_builds_the_acting_env_without_acting_env():
 
 
 # -- the fast imagination path ---------------------------------------------------------------------
-def thesis_sized_loss(fast):
+def thesis_sized_loss(fast, **kwargs):
     torch.manual_seed(0)
     wm = MultiLevelDVBF(WorldModelConfig(obs_shape=(3,), d_z=6))
     env = LatentImaginationEnv(wm, make_reward_module(6, 1))
     actor, critic = make_actor(6, env.action_spec), make_critic(6)
     return ImaginedActorCriticLoss(actor, critic, env, horizon=15, entropy_coef=1e-3,
-                                   fast_imagination=fast)
+                                   fast_imagination=fast, **kwargs)
+
+
+def test_imagined_latents_stay_in_the_starts_widened_box_on_both_paths_with_a_support_margin():
+    """A transition that diverges (its output layer scaled up) carries unbounded imagination
+    to huge latents; with ``support_margin`` both rollout paths clamp every latent into the
+    starts' box widened by the margin's share of its span, identically, and the env's box is
+    cleared afterwards."""
+    start = TensorDict(z=torch.randn(2, 16, 6), batch_size=[2, 16])
+    flat = start["z"].reshape(-1, 6)
+    span = flat.max(0).values - flat.min(0).values
+    low, high = flat.min(0).values - 0.5 * span, flat.max(0).values + 0.5 * span
+    trajs = {}
+    for name, fast, margin in (("free", True, 0.0), ("slow", False, 0.5), ("fast", True, 0.5)):
+        loss = thesis_sized_loss(fast, support_margin=margin)
+        with torch.no_grad():
+            for p in loss.imagined_env.world_model.parameters():
+                p.mul_(3.0)  # a transition far steeper than its data's
+        torch.manual_seed(4)
+        trajs[name] = loss.imagine(start)
+        assert loss.imagined_env.support is None
+        out = loss(start)
+        assert torch.isfinite(out["loss_value"]) or name == "free"
+    assert trajs["free"]["next", "z"].abs().max() > 10 * high.abs().max()
+    for name in ("slow", "fast"):
+        z = trajs[name]["next", "z"]
+        assert (z >= low - 1e-6).all() and (z <= high + 1e-6).all()
+        assert ((z - low).abs() < 1e-6).any() or ((z - high).abs() < 1e-6).any()  # it binds
+    torch.testing.assert_close(trajs["fast"]["next", "z"], trajs["slow"]["next", "z"],
+                               atol=1e-5, rtol=1e-5)
 
 
 def test_fast_imagination_gives_the_rollout_paths_trajectory_losses_and_gradients():

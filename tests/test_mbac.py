@@ -966,3 +966,53 @@ def test_taking_the_worker_state_back_leaves_the_world_model_and_reward_model_as
     # while the worker's critic did come back (three steps on from the main process's copy)
     assert any(not torch.equal(p, q) for p, q in zip(agent.agent.critic.parameters(), critic))
     assert not any(k.startswith("imagined_env.") for k in state["ac_trainer"]["loss"])
+
+
+def test_warmup_restarts_keep_the_start_whose_latent_least_surprises_the_bases_transition(
+        tmp_path):
+    """--warmup-restarts: each start draws the task's own parts anew from the same state, the one
+    with the lowest KL_z is kept, and a first start under the base's KL_z is the run without
+    restarts, bit for bit."""
+    from mbac_dssm.agents.mbac import MBACAgent, base_kl_z
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.cli import ConfigError
+    from mbac_dssm.recipes import train_mbac as mbac
+
+    tiny = dict(init_steps=40, traj_len=20, collect_every=2, eval_every=10_000, eval_episodes=1,
+                final_episodes=1, checkpoint_every=100, batch_size=4, seq_len=8, d_y=4, d_z=3,
+                conv_channels=(8, 8, 8), threads=1, progress=False, log_every=1)
+    mbac.main(with_preset(mbac.Config, mbac_defaults, env="pendulum-state", warmup_updates=2,
+                          env_steps=240, out=str(tmp_path / "base"), **tiny))
+    base = str(tmp_path / "base" / "checkpoint.pt")
+    assert base_kl_z(base) > 0 and base_kl_z(None) is None
+
+    def warmed(name, restarts, reference=None):
+        cfg = with_preset(mbac.Config, mbac_defaults, env="pendulum-pixels", method="bu",
+                          init_from=base, freeze=("transition",), warmup_updates=4,
+                          warmup_restarts=restarts, out=str(tmp_path / name), **tiny)
+        torch.manual_seed(0)  # as the recipe seeds a run
+        agent = MBACAgent(cfg)
+        if reference is not None:
+            agent.base_kl_z = reference
+        agent.collect_warmup()
+        agent.warm_up(on_update=lambda logs: agent.history.append(
+            {"update": agent.updates, "kl_z": logs["kl_z"]}))
+        state = {k: v.clone() for k, v in agent.world_model.state_dict().items()}
+        starts = list(agent.counters.get("warmup_kl_z", []))
+        left = sorted(p.name for p in agent.out.glob("warmup-start*.pt"))
+        agent.close()
+        return state, starts, left
+
+    plain, none, _ = warmed("plain", 0)
+    assert none == []
+    passed, starts, left = warmed("passed", 2, reference=float("inf"))
+    assert len(starts) == 1 and left == []
+    assert all(torch.equal(plain[k], passed[k]) for k in plain)  # nothing changed
+    chosen, starts, left = warmed("all", 2, reference=-1.0)  # no start passes: all three run
+    assert len(starts) == 3 and len(set(starts)) == 3 and left == []
+    same = all(torch.equal(plain[k], chosen[k]) for k in plain)
+    assert same == (min(range(3), key=starts.__getitem__) == 0)
+    assert all(torch.equal(plain[k], chosen[k]) for k in plain if k.startswith("transition"))
+    with pytest.raises(ConfigError, match="--warmup-restarts"):
+        with_preset(mbac.Config, mbac_defaults, env="pendulum-pixels", warmup_restarts=1,
+                    out=str(tmp_path / "x"), **tiny).validate()

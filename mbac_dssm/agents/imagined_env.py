@@ -94,6 +94,16 @@ class LatentImaginationEnv(ModelBasedEnvBase):
         self.transition.module.mean_only = bool(value)
 
     @property
+    def support(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(low, high)`` per latent dimension: each imagined next latent is clamped into that
+        box (None, the default: unbounded)."""
+        return self.transition.module.support
+
+    @support.setter
+    def support(self, box: tuple[torch.Tensor, torch.Tensor] | None) -> None:
+        self.transition.module.support = box
+
+    @property
     def reward(self) -> TensorDictModule:
         """The reward model as a :func:`~mbac_dssm.modules.agent.reward_head`."""
         return self.world_model.module[0]
@@ -173,7 +183,7 @@ class LatentImaginationEnv(ModelBasedEnvBase):
 
         face = self.transition.module
         imagined = face.world_model.imagine(start.get(self.latent_key), action, max_steps,
-                                            sample_next=face.samples())
+                                            sample_next=face.samples(), support=face.support)
         step_dim = start.batch_dims
         batch = (*start.batch_size, int(max_steps))
         root = {key: torch.stack([v[key] for v in written], dim=step_dim) for key in written[0]}

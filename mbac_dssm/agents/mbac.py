@@ -128,6 +128,14 @@ class MBACConfig(WorldModelTrainingConfig):
     speed); evaluation always starts from DMC's start"""
     warmup_updates: int = 1500
     """world-model-only updates before the actor-critic starts (Table B.3: 40000)"""
+    warmup_restarts: int = 0
+    """with --init-from an MBAC base: up to this many fresh starts of the world model's
+    task-specific parts (the y-encoder and the decoders, drawn anew; ψ as loaded) where the
+    warm-up ends with the base's transition more surprised by the new latent than by the base's
+    own (KL_z over the warm-up's last 200 updates above the base's last logged KL_z): a latent
+    in the coordinates of a symmetry that only the motor breaks, such as the pendulum's mirror
+    image, where the base's agent acts the wrong way round (docs/results.md). The least
+    surprising start is kept; summary.json lists each start's KL_z (warmup_kl_z)"""
     buffer_size: int = 150_000
     """replay capacity in decisions (Table B.3: 150000)"""
     lr_model: float = 5e-4
@@ -158,6 +166,11 @@ class MBACConfig(WorldModelTrainingConfig):
     replayed step (with replacement; the rest uniform, as before): on a sparse reward the
     actor-critic then also practises where the reward is, e.g. the hold near the top, which
     uniform starts reach in a few per cent of the draws; 0: uniform starts (the thesis)"""
+    imagine_support: float = 0.0
+    """> 0: imagined latents are clamped into the box of the imagination starts widened by
+    this share of its span per dimension (a transition that diverges off its data cannot carry
+    the values and gradients away: the cart-pole's at the end of its warm-up reached 10¹² in 30
+    steps and stopped the run with a non-finite critic gradient); 0: unbounded"""
     gamma: float = 0.99
     """discount per decision"""
     lmbda: float = 0.95
@@ -216,12 +229,13 @@ class MBACConfig(WorldModelTrainingConfig):
           "lr_actor", "lr_critic", "ac_grad_clip", "actor_objective", "actor_loc_bound",
           "return_norm", "value_bound", "entropy_coef", "target_tau", "gamma", "lmbda")),
         ("imagination", "the latent rollouts the actor-critic learns in",
-         ("horizon", "imagine_starts", "imagine_transition", "imagine_reward_share")),
+         ("horizon", "imagine_starts", "imagine_transition", "imagine_reward_share",
+          "imagine_support")),
         ("exploration", "what the collected data explore",
          ("expl_noise", "init_steps", "warmup_reset", "collect_reset")),
         ("collection", "Algorithm 1's loop: decisions, updates per decision, replay",
          ("action_repeat", "traj_len", "collect_every", "collect_workers", "warmup_updates",
-          "buffer_size")),
+          "warmup_restarts", "buffer_size")),
         ("evaluation", "how the agent is measured (deterministic policy, DMC's start)",
          ("eval_every", "eval_episodes", "final_episodes")),
         (*LOGGING_FLAGS[:2], (*LOGGING_FLAGS[2], "log_every", "checkpoint_every")),
@@ -234,7 +248,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "actor_loc_bound", "reward_from",
                                                "imagine_reward_share", "imagine_transition",
                                                "stop_return", "overlap_actor_critic",
-                                               "freeze_agent", "agent_waits_for_model")
+                                               "freeze_agent", "agent_waits_for_model",
+                                               "warmup_restarts", "imagine_support")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -252,6 +267,7 @@ class MBACConfig(WorldModelTrainingConfig):
         r = super().ranges()
         return dict(non_negative=(*r["non_negative"], "minutes", "stop_return", "ac_grad_clip",
                                   "entropy_coef", "expl_noise", "warmup_updates",
+                                  "warmup_restarts", "imagine_support",
                                   "imagine_starts", "actor_loc_bound"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "imagine_reward_share"),
@@ -291,10 +307,23 @@ class MBACConfig(WorldModelTrainingConfig):
         if self.freeze_agent and not self.agent_from:
             raise ConfigError("--freeze-agent keeps a loaded agent as it is: give --agent-from "
                               "(a fresh actor and critic must train)")
+        if self.warmup_restarts and (not self.init_from or self.init_task_parts):
+            raise ConfigError("--warmup-restarts draws the task's own world-model parts anew "
+                              "against a base's KL_z: give --init-from (an MBAC base), and not "
+                              "--init-task-parts (which loads those parts from the base)")
         if self.agent_waits_for_model and (self.freeze_agent or not self.agent_from):
             raise ConfigError("--agent-waits-for-model holds a loaded agent until the world model "
                               "settles: give --agent-from, and not --freeze-agent (which holds "
                               "it for the whole run)")
+
+
+def base_kl_z(checkpoint: str | Path | None, rows: int = 4) -> float | None:
+    """Mean KL_z of an MBAC checkpoint's last ``rows`` logged rows (None: no checkpoint, or
+    one without a training log, e.g. a sequence model's)."""
+    if not checkpoint:
+        return None
+    logged = [r["kl_z"] for r in load_checkpoint(checkpoint).get("history", []) if "kl_z" in r]
+    return float(sum(logged[-rows:]) / len(logged[-rows:])) if logged else None
 
 
 def imagination_starts(batch: TensorDictBase, n: int, reward_share: float = 0.0,
@@ -348,7 +377,8 @@ def build_actor_critic(cfg: MBACConfig, world_model, agent: LatentAgent
     loss = ImaginedActorCriticLoss(agent.actor, agent.critic, imagined, horizon=cfg.horizon,
                                    gamma=cfg.gamma, lmbda=cfg.lmbda,
                                    entropy_coef=cfg.entropy_coef, return_norm=cfg.return_norm,
-                                   value_range=value_range, actor_objective=cfg.actor_objective)
+                                   value_range=value_range, actor_objective=cfg.actor_objective,
+                                   support_margin=cfg.imagine_support)
     trainer = ActorCriticTrainer(loss, lr_actor=cfg.lr_actor, lr_critic=cfg.lr_critic,
                                  grad_clip=cfg.ac_grad_clip, target_tau=cfg.target_tau)
     return imagined, trainer
@@ -382,6 +412,9 @@ class MBACAgent:
             self._load_agent_parts(load_checkpoint(cfg.agent_from), "--agent-from",
                                    ("actor.", "critic.", "reward_model.")
                                    if cfg.agent_from_reward else ("actor.", "critic."))
+        self.base_kl_z = base_kl_z(cfg.init_from) if cfg.warmup_restarts else None
+        """the base's last logged KL_z (None: no MBAC base): the surprise --warmup-restarts
+        holds a new latent to"""
         if cfg.reward_from:
             self._load_agent_parts(load_checkpoint(cfg.reward_from), "--reward-from",
                                    ("reward_model.",))
@@ -521,6 +554,51 @@ class MBACAgent:
         return self.counters["decisions"] * self.cfg.action_repeat
 
     # -- Algorithm 1 ---------------------------------------------------------------------------
+    def warm_up(self, on_update=None, on_restart=None) -> None:
+        """The world model's warm-up: ``warmup_updates`` updates without the actor-critic
+        (``on_update(logs)`` after each), and with ``warmup_restarts`` the fresh starts of the
+        task's own parts where the warm-up left a latent that surprises the base's transition
+        (:attr:`MBACConfig.warmup_restarts`; ``on_restart(kl_z)`` before each, with the KL_z
+        of the start that failed). Every start begins from the same state (saved
+        beside the checkpoint, so that a killed run resumes into the same choice) but for the
+        task parts' draw; the least surprising start's state is kept."""
+        cfg = self.cfg
+        restarts = cfg.warmup_restarts if self.base_kl_z is not None else 0
+        starts = self.counters.setdefault("warmup_kl_z", [])
+        start_file = self.out / "warmup-start.pt"
+        if restarts and self.updates == 0 and not starts:
+            save_checkpoint(self.state_dict(), start_file)
+        while True:
+            while self.updates < cfg.warmup_updates:
+                logs = self.update(train_agent=False)
+                if on_update is not None:
+                    on_update(logs)
+            if not restarts or len(starts) > restarts:
+                return
+            starts.append(self._warmup_kl_z())
+            best = min(range(len(starts)), key=starts.__getitem__)
+            if starts[-1] <= self.base_kl_z or len(starts) > restarts:
+                if best != len(starts) - 1:
+                    self.load_state_dict(load_checkpoint(self.out / f"warmup-start-{best}.pt"))
+                    self.counters["warmup_kl_z"] = starts
+                for path in (start_file, *self.out.glob("warmup-start-*.pt")):
+                    path.unlink(missing_ok=True)
+                return
+            save_checkpoint(self.state_dict(), self.out / f"warmup-start-{len(starts) - 1}.pt")
+            if on_restart is not None:
+                on_restart(starts[-1])
+            self.load_state_dict(load_checkpoint(start_file))
+            self.counters["warmup_kl_z"] = starts
+            torch.manual_seed(cfg.seed + 7919 * len(starts))  # this start's own draw
+            self.world_model.reset_task_parts()
+
+    def _warmup_kl_z(self, last: int = 200) -> float:
+        """Mean KL_z of the logged rows over the warm-up's last ``last`` updates."""
+        rows = [r["kl_z"] for r in self.history
+                if self.cfg.warmup_updates - last < r["update"] <= self.cfg.warmup_updates
+                and "kl_z" in r]
+        return float(sum(rows) / len(rows)) if rows else float("inf")
+
     def collect_warmup(self, on_trajectory=None) -> None:
         """Uniformly random trajectories until the replay holds ``init_steps`` decisions."""
         cfg = self.cfg
@@ -894,4 +972,5 @@ def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> 
         "agent_trains_from": (agent.counters["agent_trains_from"] if cfg.agent_waits_for_model
                               else 0),
         "standard_episode_env_steps": agent.eval_len * cfg.action_repeat,
+        "warmup_kl_z": list(agent.counters.get("warmup_kl_z", [])), "base_kl_z": agent.base_kl_z,
     }

@@ -121,7 +121,10 @@ MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels"
 # published 100k-env-step tables (8: one decision every 0.08 s, as the pendulum's 4), with 1,250
 # random warm-up decisions (10k env steps, as the pendulum's 2,500 at 4). State: σ_x 0.05 as the
 # pendulum's, ζ_rec at the same error per entry over three entries (SSE / σ_x² ≤ 3.2).
-_CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250)
+# Imagined latents held within half a span of the starts' box: the cart-pole's transition at the
+# end of its warm-up can diverge off its data (10¹² within 30 steps with d_z 8 and a 256-wide
+# transition, a non-finite critic gradient at the first actor-critic step).
+_CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250, imagine_support=0.5)
 MBAC_PRESETS[("cartpole-state", "full")] = dict(MBAC_PRESETS[("pendulum-state", "full")],
                                                 action_repeat=8)
 MBAC_PRESETS[("cartpole-state", "cpu")] = dict(MBAC_PRESETS[("pendulum-state", "cpu")],

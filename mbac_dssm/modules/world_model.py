@@ -250,6 +250,15 @@ class MultiLevelDVBF(nn.Module):
             if name.split(".", 1)[0] not in PSI_MODULES:
                 yield name, p
 
+    def reset_task_parts(self) -> None:
+        """Draw the task-specific modules' parameters anew from torch's generator (their
+        constructors' initialisation); ψ stays as it is."""
+        for name, module in self.named_children():
+            if name not in PSI_MODULES:
+                for m in module.modules():
+                    if hasattr(m, "reset_parameters"):
+                        m.reset_parameters()
+
     # -- observation handling -------------------------------------------------------------------
     def preprocess(self, x: torch.Tensor) -> torch.Tensor:
         """Observations in the model's dtype: uint8 frames are scaled to [0, 1]."""
@@ -343,7 +352,8 @@ class MultiLevelDVBF(nn.Module):
         return TransitionStep(sample(loc, scale), loc, scale)
 
     def imagine(self, z: torch.Tensor, policy: Callable[[torch.Tensor], torch.Tensor],
-                horizon: int, *, sample_next: bool = True) -> Imagination:
+                horizon: int, *, sample_next: bool = True,
+                support: tuple[torch.Tensor, torch.Tensor] | None = None) -> Imagination:
         """Latent futures under a closed-loop policy: ``u_t = policy(z_t)``, ``z_{t+1} ~
         q_trans(z_{t+1} | z_t, u_t)`` for ``t < horizon`` (thesis §2.4.4, the imagined
         rollouts of Algorithm 1).
@@ -353,6 +363,8 @@ class MultiLevelDVBF(nn.Module):
             policy: maps latents ``[*B, d_z]`` to actions ``[*B, d_u]``.
             horizon: steps H.
             sample_next: draw each next latent (reparameterised) or follow the mean.
+            support: ``(low, high)`` per latent dimension: each next latent is clamped into
+                that box (None: unbounded).
 
         Returns:
             :class:`Imagination` with ``z`` ``[*B, H + 1, d_z]`` and ``action`` ``[*B, H, d_u]``.
@@ -361,6 +373,8 @@ class MultiLevelDVBF(nn.Module):
         for _ in range(int(horizon)):
             u = policy(z)
             z = self.transition_step(z, u, sample_next=sample_next).z
+            if support is not None:
+                z = torch.maximum(torch.minimum(z, support[1]), support[0])
             zs.append(z), actions.append(u)
         time = z.dim() - 1
         return Imagination(torch.stack(zs, dim=time), torch.stack(actions, dim=time))
@@ -524,6 +538,8 @@ class TransitionFace(nn.Module):
         self.mean_only = False
         """always the mean, whatever the exploration type (a sampled policy beside a noiseless
         transition: ``LatentImaginationEnv.transition_mean``)"""
+        self.support: tuple[torch.Tensor, torch.Tensor] | None = None
+        """``(low, high)``: each next latent is clamped into that box (None: unbounded)"""
 
     def samples(self) -> bool:
         """Whether a step now draws (``RANDOM``, unless ``mean_only``) or takes the mean."""
@@ -531,7 +547,11 @@ class TransitionFace(nn.Module):
                 is ExplorationType.RANDOM)
 
     def forward(self, z: torch.Tensor, action: torch.Tensor) -> TransitionStep:
-        return self.world_model.transition_step(z, action, sample_next=self.samples())
+        step = self.world_model.transition_step(z, action, sample_next=self.samples())
+        if self.support is None:
+            return step
+        low, high = self.support
+        return step._replace(z=torch.maximum(torch.minimum(step.z, high), low))
 
 
 class _Face(nn.Module):

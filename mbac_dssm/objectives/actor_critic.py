@@ -77,6 +77,11 @@ class ImaginedActorCriticLoss(LossModule):
         value_range: ``(low, high)`` of the values that can exist (e.g. ``(0, r_max / (1 − γ))``
             for rewards in ``[0, r_max]``): the target critic's bootstrap is clamped into it, so
             the λ-returns (and the critic's targets) stay inside; None: unclamped (the thesis).
+        support_margin: > 0: each imagined latent is clamped into the box of the start latents
+            widened by this share of its span per dimension (the env's ``support``), so that a
+            transition that diverges away from its data (the cart-pole's wide one at the end of
+            its warm-up: latents of 10¹² within 30 steps) cannot take the values and gradients
+            with it; 0: unbounded (the thesis).
 
     Example:
         >>> from mbac_dssm.agents.imagined_env import LatentImaginationEnv
@@ -132,12 +137,13 @@ class ImaginedActorCriticLoss(LossModule):
                  entropy_coef: float = 0.0, fast_imagination: bool = True,
                  return_norm: bool = False, return_norm_decay: float = 0.99,
                  value_range: tuple[float, float] | None = None,
-                 actor_objective: str = "dynamics"):
+                 actor_objective: str = "dynamics", support_margin: float = 0.0):
         super().__init__()
         if actor_objective not in ACTOR_OBJECTIVES:
             raise ValueError(f"actor_objective must be one of {ACTOR_OBJECTIVES}, got "
                              f"{actor_objective!r}")
         self.actor_objective = actor_objective
+        self.support_margin = float(support_margin)
         self.actor_network = actor
         self.convert_to_functional(critic, "value_network", create_target_params=True)
         self.imagined_env = imagined_env
@@ -206,11 +212,20 @@ class ImaginedActorCriticLoss(LossModule):
         start = TensorDict({self.tensor_keys.latent: z.reshape(-1, z.shape[-1])},
                            batch_size=[z[..., 0].numel()])
         env = self.imagined_env
-        with held_out(env), set_exploration_type(ExplorationType.RANDOM):
-            if self.fast_imagination and hasattr(env, "fast_rollout"):
-                return env.fast_rollout(self.horizon, self.actor_network, start)
-            return env.rollout(self.horizon, policy=self.actor_network, auto_reset=False,
-                               tensordict=env.reset(start))
+        if self.support_margin:  # the starts' box, widened by the margin's share of its span
+            flat = start.get(self.tensor_keys.latent)
+            low, high = flat.min(0).values, flat.max(0).values
+            pad = self.support_margin * (high - low)
+            env.support = (low - pad, high + pad)
+        try:
+            with held_out(env), set_exploration_type(ExplorationType.RANDOM):
+                if self.fast_imagination and hasattr(env, "fast_rollout"):
+                    return env.fast_rollout(self.horizon, self.actor_network, start)
+                return env.rollout(self.horizon, policy=self.actor_network, auto_reset=False,
+                                   tensordict=env.reset(start))
+        finally:
+            if self.support_margin:
+                env.support = None
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         advantage_form = self.actor_objective == "advantage"

@@ -94,6 +94,11 @@ class Config:
     base's transition and KL_z, REWO's initial phase ends after ~550-650 updates with the pixel
     latent on the state agent's coordinates, so the carried-over agent can collect from there
     (docs/results.md, "The levers")"""
+    pixel_warmup_restarts: int = 2
+    """fresh starts of the pixel stage's frame encoder and decoders where its warm-up ends with
+    KL_z above the state base's (--warmup-restarts of the MBAC recipe): the pixel latent then
+    took the mirror image of the base's coordinates, where the carried-over agent pushes the
+    wrong way (docs/results.md, "The mirror-image latent"); 0: none"""
     freeze: tuple[str, ...] = ("transition",)
     """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
     thesis' bu, every part of ψ trained under the constraint)"""
@@ -143,7 +148,8 @@ class Config:
          ("state_env_steps", "state_stop_return", "state_minutes")),
         ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
-          "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "freeze",
+          "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "pixel_warmup_restarts",
+          "freeze",
           "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
           "noise_ramp_updates", "lambda_rec_step", "pixel_imagine_reward_share",
           "pixel_check_episodes")),
@@ -194,6 +200,7 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
                    "imagine_reward_share": cfg.pixel_imagine_reward_share,
                    "final_episodes": cfg.pixel_check_episodes,
                    "warmup_updates": cfg.pixel_warmup_updates,
+                   "warmup_restarts": cfg.pixel_warmup_restarts,
                    **common,
                    "eval_every": cfg.pixel_eval_every, **pixel_only})
 
@@ -239,7 +246,8 @@ def cli(argv=None) -> dict:
         cfg = parse_config(Config, argv, description=__doc__)
         check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
                                         "pixel_stop_return", "pixel_minutes",
-                                        "pixel_warmup_updates", "noise_ramp_updates"),
+                                        "pixel_warmup_updates", "pixel_warmup_restarts",
+                                        "noise_ramp_updates"),
                      positive=("lambda_rec_step",), unit=("pixel_imagine_reward_share",))
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},

@@ -208,6 +208,13 @@ class Progress:
         if n % cfg.checkpoint_every == 0:
             self.checkpoint()
 
+    def restarted(self, kl_z: float) -> None:
+        """The world model's warm-up starts again (``--warmup-restarts``): say why."""
+        tqdm.write(f"[warm-up] KL_z {kl_z:.2f} above the base's {self.agent.base_kl_z:.2f}: "
+                   f"the latent is not in the base's coordinates; the task's own parts start "
+                   f"anew ({len(self.agent.counters['warmup_kl_z'])} of "
+                   f"{self.agent.cfg.warmup_restarts} restarts)")
+
     def checkpoint(self) -> None:
         """Save the run unless the last checkpoint already holds this state."""
         agent = self.agent

@@ -88,8 +88,7 @@ def _run(agent: MBACAgent) -> dict:
     progress.checkpoint()
     progress.time_parts()  # what an update costs here: the ETA before the main loop runs
     # Warm-up phase of the world model (no policy learning yet).
-    while agent.updates < cfg.warmup_updates:
-        progress.updated(agent.update(train_agent=False))
+    agent.warm_up(on_update=progress.updated, on_restart=progress.restarted)
     if not agent.evals:
         progress.evaluated()
 
