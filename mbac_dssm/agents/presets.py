@@ -121,18 +121,25 @@ MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels"
 # published 100k-env-step tables (8: one decision every 0.08 s, as the pendulum's 4), with 1,250
 # random warm-up decisions (10k env steps, as the pendulum's 2,500 at 4). State: σ_x 0.05 as the
 # pendulum's, ζ_rec at the same error per entry over three entries (SSE / σ_x² ≤ 3.2).
-# Imagined latents held within half a span of the starts' box: the cart-pole's transition at the
-# end of its warm-up can diverge off its data (10¹² within 30 steps with d_z 8 and a 256-wide
-# transition, a non-finite critic gradient at the first actor-critic step).
-_CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250, imagine_support=0.5)
+# The cart-pole's agent (docs/results.md, "The cart-pole"): d_z 8 and a 256-wide transition (the
+# pole's velocity at the top, which the 6 / 128 model folds into the angle), ten times the
+# actor's rate and twice its horizon (H 30: 2.4 s), one update per collected decision at its
+# action repeat of 8 (the pendulum state agent's updates per env step), and imagined latents held
+# within half a span of the starts' box (that transition can diverge off its data at the end of
+# the warm-up: 10¹² within 30 steps, a non-finite critic gradient at the first actor-critic step).
+# The pixel preset shares d_z and the transition's widths, so that a cart-pole state base's ψ fits.
+_CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250)
+_CARTPOLE_AGENT = dict(d_z=8, transition_hidden=(256, 256), lr_actor=1e-3, horizon=30,
+                       imagine_support=0.5, collect_every=100)
 MBAC_PRESETS[("cartpole-state", "full")] = dict(MBAC_PRESETS[("pendulum-state", "full")],
                                                 action_repeat=8)
 MBAC_PRESETS[("cartpole-state", "cpu")] = dict(MBAC_PRESETS[("pendulum-state", "cpu")],
-                                               **_CARTPOLE_LOOP, zeta_rec=-4.62,
+                                               **_CARTPOLE_LOOP, **_CARTPOLE_AGENT,
+                                               zeta_rec=-4.62,
                                                vector_hidden=_CPU_WM_WIDTHS["vector_hidden"])
 MBAC_PRESETS[("cartpole-pixels", "full")] = dict(_MBAC_FULL, action_repeat=8)
 MBAC_PRESETS[("cartpole-pixels", "cpu")] = dict(MBAC_PRESETS[("pendulum-pixels", "cpu")],
-                                                **_CARTPOLE_LOOP)
+                                                **_CARTPOLE_LOOP, **_CARTPOLE_AGENT)
 
 
 def default_device() -> str:
