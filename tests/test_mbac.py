@@ -999,6 +999,9 @@ def test_warmup_restarts_keep_the_start_whose_latent_least_surprises_the_bases_t
             {"update": agent.updates, "kl_z": logs["kl_z"]}))
         state = {k: v.clone() for k, v in agent.world_model.state_dict().items()}
         starts = list(agent.counters.get("warmup_kl_z", []))
+        agent.warm_up()  # as a resumed run calls it again: the choice stands
+        assert agent.counters.get("warmup_kl_z", []) == starts
+        assert all(torch.equal(v, agent.world_model.state_dict()[k]) for k, v in state.items())
         left = sorted(p.name for p in agent.out.glob("warmup-start*.pt"))
         agent.close()
         return state, starts, left

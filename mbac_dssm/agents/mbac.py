@@ -565,6 +565,8 @@ class MBACAgent:
         cfg = self.cfg
         restarts = cfg.warmup_restarts if self.base_kl_z is not None else 0
         starts = self.counters.setdefault("warmup_kl_z", [])
+        if self.counters.get("warmup_chosen"):  # a resumed run past its choice
+            return
         start_file = self.out / "warmup-start.pt"
         if restarts and self.updates == 0 and not starts:
             save_checkpoint(self.state_dict(), start_file)
@@ -573,7 +575,7 @@ class MBACAgent:
                 logs = self.update(train_agent=False)
                 if on_update is not None:
                     on_update(logs)
-            if not restarts or len(starts) > restarts:
+            if not restarts:
                 return
             starts.append(self._warmup_kl_z())
             best = min(range(len(starts)), key=starts.__getitem__)
@@ -581,6 +583,7 @@ class MBACAgent:
                 if best != len(starts) - 1:
                     self.load_state_dict(load_checkpoint(self.out / f"warmup-start-{best}.pt"))
                     self.counters["warmup_kl_z"] = starts
+                self.counters["warmup_chosen"] = True
                 for path in (start_file, *self.out.glob("warmup-start-*.pt")):
                     path.unlink(missing_ok=True)
                 return
