@@ -7,8 +7,7 @@ policy). Its methods are the lines of Algorithm 1; a recipe strings them togethe
 
     agent = MBACAgent(MBACConfig(env="pendulum-state", preset="cpu", out="runs/x"))
     agent.collect_warmup()                          # random warm-up data
-    while agent.updates < cfg.warmup_updates:       # world-model warm-up
-        agent.update(train_agent=False)
+    agent.warm_up()                                 # world-model updates (--warmup-restarts)
     for trajectories in agent.collector():          # lines 4-5: act in the real env
         while agent.cycle_updates < agent.updates_per_cycle:  # lines 6-11: learn
             agent.update(train_agent=True)
