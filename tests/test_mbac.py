@@ -730,6 +730,24 @@ def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
     assert alignment["linear_r2"] <= 1.0 and 0.0 <= alignment["angle_err"] <= 180.0
 
 
+def test_curriculum_pixel_budget_is_the_systems_unless_given(tmp_path, capsys):
+    """The pendulum's pixel stage ends at 22k pixel env steps at the latest (the carried-over
+    agent balances by then), the cart-pole's at the published tables' 100k."""
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    def budget(argv):
+        cfg = curriculum.parse_config(curriculum.Config, argv)
+        return curriculum.pixel_stage_values(cfg, "base.pt", "run", {}, {})["env_steps"]
+
+    assert budget([]) == 22_000
+    assert budget(["--system", "cartpole"]) == 100_000
+    assert budget(["--system", "cartpole", "--pixel-env-steps", "5000"]) == 5000
+    with pytest.raises(SystemExit):
+        curriculum.cli(["--pixel-env-steps", "0", "--out", str(tmp_path / "cur")])
+    assert "--pixel-env-steps must be at least 1" in capsys.readouterr().err
+    assert not (tmp_path / "cur").exists()
+
+
 def test_curriculum_pixel_warmup_is_its_own_unless_stage_or_pixel_args_name_it():
     """The pixel stage's warm-up: the curriculum's --pixel-warmup-updates (600, where REWO's
     initial phase ends with KL_z), not the pixel preset's 1,500; --stage-args, then

@@ -51,6 +51,10 @@ from mbac_dssm.recipes import train_mbac as mbac
 from mbac_dssm.recipes.command import RUN_ERRORS
 
 
+PIXEL_ENV_STEPS = {"pendulum": 22_000, "cartpole": 100_000}
+"""each system's default pixel budget (--pixel-env-steps)"""
+
+
 @dataclasses.dataclass
 class Config:
     out: str = "runs/curriculum"
@@ -77,9 +81,10 @@ class Config:
     state_minutes: float = 0.0
     """safety cap on the state base's wall-clock minutes (0: none; where it binds the result
     depends on the machine, and both summaries say so: minutes_cap_bound)"""
-    pixel_env_steps: int = 22_000
-    """env-step budget of the pixel agent (what the carried-over agent needs to balance:
-    docs/results.md, "The main job")"""
+    pixel_env_steps: int | None = None
+    """env-step budget of the pixel agent (default: the system's, ``PIXEL_ENV_STEPS``: what the
+    carried-over pendulum agent needs to balance, docs/results.md "The main job"; the published
+    100k budget for the cart-pole)"""
     pixel_stop_return: float = 800.0
     """the pixel agent ends before its budget once it has learnt the swing-up: an evaluation
     (and its 10-episode check) reaching this return (0: the whole budget)"""
@@ -189,7 +194,8 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
     before; ``base`` is the state stage's checkpoint, ``name`` the run's logging name."""
     return dict(env=f"{cfg.system}-pixels", method=cfg.method, init_from=base,
                 agent_from=base if cfg.agent_from_base else None,
-                agent_from_reward=cfg.agent_from_base, env_steps=cfg.pixel_env_steps,
+                agent_from_reward=cfg.agent_from_base,
+                env_steps=cfg.pixel_env_steps or PIXEL_ENV_STEPS[cfg.system],
                 minutes=cfg.pixel_minutes, stop_return=cfg.pixel_stop_return,
                 run_name=f"{name}-pixels",
                 **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
