@@ -87,7 +87,7 @@ class Config:
     100k budget for the cart-pole)"""
     pixel_stop_return: float = 800.0
     """the pixel agent ends before its budget once it has learnt the swing-up: an evaluation
-    (and its 10-episode check) reaching this return (0: the whole budget)"""
+    (and its --pixel-check-episodes check) reaching this return (0: the whole budget)"""
     pixel_eval_every: int = 2000
     """pixel env steps between the pixel agent's evaluations (each one a chance to end at
     --pixel-stop-return)"""
@@ -195,7 +195,8 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
     return dict(env=f"{cfg.system}-pixels", method=cfg.method, init_from=base,
                 agent_from=base if cfg.agent_from_base else None,
                 agent_from_reward=cfg.agent_from_base,
-                env_steps=cfg.pixel_env_steps or PIXEL_ENV_STEPS[cfg.system],
+                env_steps=(PIXEL_ENV_STEPS[cfg.system] if cfg.pixel_env_steps is None
+                           else cfg.pixel_env_steps),
                 minutes=cfg.pixel_minutes, stop_return=cfg.pixel_stop_return,
                 run_name=f"{name}-pixels",
                 **{"freeze": tuple(cfg.freeze), "initial_phase_means": cfg.initial_phase_means,
