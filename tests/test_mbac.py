@@ -464,6 +464,34 @@ def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
     assert balanced.item() == pytest.approx(0.25 * 16)  # the rewarded step's error counts as half
 
 
+def test_reward_loss_lets_its_share_of_the_gradient_into_the_latents():
+    from mbac_dssm.objectives.reward import RewardModelLoss
+
+    torch.manual_seed(0)
+    reward = make_reward_module(3, 1, (16,))
+    z0, r = torch.randn(2, 5, 3), 2.0 * torch.rand(2, 5, 1)
+
+    def grads(share):
+        z = z0.clone().requires_grad_(True)
+        reward.zero_grad()
+        batch = TensorDict({("posterior", "z"): z, "action": torch.ones(2, 5, 1),
+                            ("next", "reward"): r}, batch_size=[2, 5])
+        loss = RewardModelLoss(reward, latent_grad=share)(batch)["loss_reward"]
+        loss.backward()
+        return loss.detach(), z.grad, [p.grad.clone() for p in reward.parameters()]
+
+    detached, half, whole = grads(0.0), grads(0.5), grads(1.0)
+    assert detached[1] is None  # the default: the latent space is the ELBO's alone
+    assert whole[1].abs().sum() > 0
+    torch.testing.assert_close(half[1], 0.5 * whole[1])
+    for value, _, own in (half, whole):  # the loss and the reward model's own step unchanged
+        assert value == detached[0]
+        for a, b in zip(own, detached[2]):
+            torch.testing.assert_close(a, b)
+    with pytest.raises(ValueError, match="latent_grad"):
+        RewardModelLoss(reward, latent_grad=1.5)
+
+
 def test_bounded_reward_model_stays_in_range_and_fits_rewards_inside_it():
     from mbac_dssm.objectives.reward import RewardModelLoss
 

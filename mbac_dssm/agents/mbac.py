@@ -179,6 +179,11 @@ class MBACConfig(WorldModelTrainingConfig):
     reward_bound: bool = True
     """squash the reward model into the env's range, [0, action repeat] per decision (DMC
     rewards are in [0, 1] per control step); off: an unbounded regression"""
+    reward_shapes_latent: float = 0.0
+    """share of the reward model's gradient that reaches the posterior latents (and through
+    them the encoders and ψ): 0, the latent space is the ELBO's alone (the thesis); 1, the
+    reward's error shapes z as in PlaNet and Dreamer, so a small part of the frame that decides
+    the reward (the cart-pole's pole) is not left out of z"""
     overlap_actor_critic: bool = False
     """run each update's actor-critic step in a second process while the main one runs the next
     world-model step: the same algorithm (each step reads the batch and the weights its own
@@ -225,8 +230,9 @@ class MBACConfig(WorldModelTrainingConfig):
         ("agent", "reward model r(z, u), actor π(u | z), critic V(z), and how they learn "
          "(§2.4.4, Table B.3)",
          ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance", "reward_bound",
-          "lr_actor", "lr_critic", "ac_grad_clip", "actor_objective", "actor_loc_bound",
-          "return_norm", "value_bound", "entropy_coef", "target_tau", "gamma", "lmbda")),
+          "reward_shapes_latent", "lr_actor", "lr_critic", "ac_grad_clip", "actor_objective",
+          "actor_loc_bound", "return_norm", "value_bound", "entropy_coef", "target_tau", "gamma",
+          "lmbda")),
         ("imagination", "the latent rollouts the actor-critic learns in",
          ("horizon", "imagine_starts", "imagine_transition", "imagine_reward_share",
           "imagine_support")),
@@ -248,7 +254,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "imagine_reward_share", "imagine_transition",
                                                "stop_return", "overlap_actor_critic",
                                                "freeze_agent", "agent_waits_for_model",
-                                               "warmup_restarts", "imagine_support")
+                                               "warmup_restarts", "imagine_support",
+                                               "reward_shapes_latent")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -269,7 +276,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                   "warmup_restarts", "imagine_support",
                                   "imagine_starts", "actor_loc_bound"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
-                    unit=(*r["unit"], "lmbda", "imagine_reward_share"),
+                    unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
 
     def validate(self) -> None:
@@ -417,7 +424,8 @@ class MBACAgent:
         if cfg.reward_from:
             self._load_agent_parts(load_checkpoint(cfg.reward_from), "--reward-from",
                                    ("reward_model.",))
-        self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance)
+        self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance,
+                                           latent_grad=cfg.reward_shapes_latent)
         self.agent.reward_model.requires_grad_(not cfg.freeze_agent)
         reward_groups = [] if cfg.freeze_agent else [
             {"params": list(self.agent.reward_model.parameters()), "name": "reward",

@@ -13,8 +13,11 @@ class RewardModelLoss(LossModule):
     """``loss_reward = ½ E[(r(z_t, u_t) - r_t)²]`` over a ``[B, T]`` batch.
 
     The latents are the world model's posterior draws, written into the batch by
-    :class:`~mbac_dssm.objectives.DVBFLoss`; they are detached, so the reward model learns on top
-    of the latent space without reshaping it (the ELBO and its constraints alone train ψ).
+    :class:`~mbac_dssm.objectives.DVBFLoss`. By default they are detached, so the reward model
+    learns on top of the latent space without reshaping it (the ELBO and its constraints alone
+    train ψ); with ``latent_grad`` > 0 that share of the loss' gradient flows on into the
+    latents (the loss' value and the reward model's own gradient are unchanged), as in PlaNet
+    and Dreamer, where the reward head shapes the representation.
 
     With ``balance=True`` the rewarded steps (``r > 0``) and the others weigh half of the loss
     each whenever a batch holds both, like the skewed reward-prediction sampling of UNREAL
@@ -25,6 +28,7 @@ class RewardModelLoss(LossModule):
     Args:
         reward_model: ``TensorDictModule`` in ``["z", "action"]`` out ``["reward"]``.
         balance: balance rewarded and unrewarded steps in the loss.
+        latent_grad: the share of the gradient that reaches the latents, in [0, 1] (0: none).
     """
 
     @dataclass
@@ -42,16 +46,22 @@ class RewardModelLoss(LossModule):
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
 
-    def __init__(self, reward_model: TensorDictModule, *, balance: bool = False):
+    def __init__(self, reward_model: TensorDictModule, *, balance: bool = False,
+                 latent_grad: float = 0.0):
         super().__init__()
+        if not 0.0 <= latent_grad <= 1.0:
+            raise ValueError(f"latent_grad must lie in [0, 1], got {latent_grad!r}")
         self.reward_model = reward_model
         self.balance = balance
+        self.latent_grad = float(latent_grad)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        z = tensordict.get(self.tensor_keys.latent).detach()
+        z = tensordict.get(self.tensor_keys.latent)
+        z = z.detach() if not self.latent_grad else (  # the same value, a share of the gradient
+            z.detach() + self.latent_grad * (z - z.detach()))
         u = tensordict.get(self.tensor_keys.action)
         inputs = TensorDict(z=z, action=u, batch_size=z.shape[:-1])
         pred = self.reward_model(inputs).get("reward")
