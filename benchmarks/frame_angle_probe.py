@@ -24,12 +24,12 @@ BANDS = {"upright": 0.0, "horizontal": 90.0, "hanging": 180.0}
 HALF_WIDTH = 8.0
 
 
-def pose(env, name: str, degrees: float) -> np.ndarray:
+def pose(env, degrees: float) -> np.ndarray:
     """The frame of the pole at ``degrees`` from upright (the cart-pole's cart at 0), at rest."""
     physics = env.sim.physics
     physics.data.qvel[:] = 0.0
-    physics.data.qpos[:] = (np.radians(degrees),) if name.startswith("pendulum") else (
-        0.0, np.radians(degrees))
+    angle = np.radians(degrees)
+    physics.data.qpos[:] = (angle,) if env.sim.spec.domain == "pendulum" else (0.0, angle)
     physics.forward()
     return env.sim.pixels().reshape(-1) / 255.0
 
@@ -66,7 +66,7 @@ def main() -> None:
             env.reset()
             for band, centre in BANDS.items():
                 angles = centre + rng.uniform(-HALF_WIDTH, HALF_WIDTH, args.frames)
-                frames = np.stack([pose(env, name, a) for a in angles])
+                frames = np.stack([pose(env, a) for a in angles])
                 probe = probe_error(frames, angles, train)
                 naive = float(np.abs(angles[train:] - angles[:train].mean()).mean())
                 print(f"{name:>16} {size:>4} {band:>10} {probe:>11.3f}° {naive:>11.3f}° "
