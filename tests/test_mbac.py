@@ -820,6 +820,22 @@ def test_curriculum_refuses_stage_flags_it_sets_itself_before_any_stage_runs(tmp
     assert not out.exists()
 
 
+@pytest.mark.parametrize("extra", [[], ["--pixel-warmup-restarts", "0",
+                                         "--pixel-args", "--warmup-restarts 1"]])
+def test_curriculum_refuses_warmup_restarts_without_kl_z_before_any_stage_runs(tmp_path, capsys,
+                                                                             extra):
+    """A restart compares the warm-up's KL_z with the base's: without KL_z in the warm-up every
+    start would be redrawn, so the curriculum refuses the pair before the state stage runs."""
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    out = tmp_path / "cur"
+    with pytest.raises(SystemExit) as exit_:  # the stage's own default: 2 restarts
+        curriculum.cli(["--out", str(out), "--no-initial-phase-kl-z", "--no-progress", *extra])
+    assert exit_.value.code == 2
+    assert "give --pixel-warmup-restarts 0 too" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_imagination_starts_draw_the_reward_share_from_rewarded_steps_only():
     from mbac_dssm.agents.mbac import imagination_starts
 
@@ -1065,3 +1081,10 @@ def test_warmup_restarts_keep_the_start_whose_latent_least_surprises_the_bases_t
     with pytest.raises(ConfigError, match="--warmup-restarts"):
         with_preset(mbac.Config, mbac_defaults, env="pendulum-pixels", warmup_restarts=1,
                     out=str(tmp_path / "x"), **tiny).validate()
+    with pytest.raises(ConfigError, match="without --initial-phase-kl-z"):
+        with_preset(mbac.Config, mbac_defaults, env="pendulum-pixels", method="bu",
+                    init_from=base, warmup_restarts=1, initial_phase_kl_z=False,
+                    out=str(tmp_path / "x"), **tiny).validate()
+    with_preset(mbac.Config, mbac_defaults, env="pendulum-pixels", method="bu", init_from=base,
+                warmup_restarts=1, initial_phase_kl_z=True, out=str(tmp_path / "x"),
+                **tiny).validate()

@@ -317,6 +317,11 @@ class MBACConfig(WorldModelTrainingConfig):
             raise ConfigError("--warmup-restarts draws the task's own world-model parts anew "
                               "against a base's KL_z: give --init-from (an MBAC base), and not "
                               "--init-task-parts (which loads those parts from the base)")
+        if self.warmup_restarts and not self.initial_phase_kl_z:
+            raise ConfigError("--warmup-restarts compares the warm-up's KL_z with the base's, and "
+                              "a warm-up without --initial-phase-kl-z does not minimise it (every "
+                              "start would be drawn anew): give --initial-phase-kl-z, or "
+                              "--warmup-restarts 0")
         if self.agent_waits_for_model and (self.freeze_agent or not self.agent_from):
             raise ConfigError("--agent-waits-for-model holds a loaded agent until the world model "
                               "settles: give --agent-from, and not --freeze-agent (which holds "

@@ -256,6 +256,14 @@ def cli(argv=None) -> dict:
                                         "pixel_warmup_updates", "pixel_warmup_restarts",
                                         "noise_ramp_updates"),
                      positive=("lambda_rec_step",), unit=("pixel_imagine_reward_share",))
+        pixel = {"warmup_restarts": cfg.pixel_warmup_restarts,
+                 "initial_phase_kl_z": cfg.initial_phase_kl_z,
+                 **stage_flags(cfg.stage_args, "--stage-args"),
+                 **given_flags(MBACConfig, shlex.split(cfg.pixel_args))}
+        if pixel["warmup_restarts"] and not pixel["initial_phase_kl_z"]:
+            raise ConfigError("--no-initial-phase-kl-z: give --pixel-warmup-restarts 0 too (a "
+                              "restart compares the warm-up's KL_z with the base's, and a warm-up "
+                              "without KL_z does not minimise it: every start would be redrawn)")
         summary = main(cfg)
     print(json.dumps({k: v for k, v in summary.items() if k not in ("state", "pixels")},
                      indent=2))
