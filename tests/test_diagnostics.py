@@ -199,7 +199,8 @@ def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alo
           "--set", "lr_model=1e-6"])  # seeded as the run: the same rows again
     assert [json.loads(line) for line in capsys.readouterr().out.splitlines()] == rows
     assert rows[0]["identity_r2"] > 0.99 and rows[0]["angle_err"] < rows[0]["base_angle_err"] + 1
-    assert {"rec", "initial_phase", "lambda_rec", "linear_r2", "y_saturation"} <= set(rows[0])
+    assert {"rec", "kl_z", "initial_phase", "lambda_rec", "linear_r2",
+            "y_saturation"} <= set(rows[0])
     assert sorted(p.name for p in run.iterdir()) == ["config.json"]
     with pytest.raises(SystemExit, match="not an MBAC field"):
         main(["warmup_alignment", str(run), "--set", "no_such_field=1"])

@@ -7,7 +7,8 @@
 Replays the world-model warm-up of the run in the folder from its ``config.json`` alone (its
 base, seed and every value; ``--set FIELD=VALUE`` changes one, e.g. the lever under test) in a
 temporary folder: the random warm-up data, then ``--updates`` world-model updates. Every
-``--every`` updates it prints a JSON row: the reconstruction, REWO's phase and λ_rec, and
+``--every`` updates it prints a JSON row: the reconstruction, KL_z (how far the latent is from
+what the transition foresees), REWO's phase and λ_rec, and
 :func:`mbac_dssm.evaluation.metrics.latent_alignment` of the model against its base on the
 random-action episodes :func:`mbac_dssm.agents.transfer.transfer_alignment` plays (identity R²:
 1 where z is the base's z, which the carried-over actor, critic and reward model need). With
@@ -62,7 +63,8 @@ def warmup_rows(cfg: MBACConfig, updates: int, every: int, *, eval_every: int = 
                 aligned = latent_alignment(model, base_model, played, obs_key,
                                            domain=get_task(cfg.env).domain)
             model.train()
-            row = {"update": n, "rec": logs["rec"], "initial_phase": agent.rewo.initial_phase,
+            row = {"update": n, "rec": logs["rec"], "kl_z": logs["kl_z"],
+                   "initial_phase": agent.rewo.initial_phase,
                    "lambda_rec": agent.rewo.lambda_rec, **aligned}
             if eval_every and n % eval_every == 0:
                 row["eval_return"] = agent.evaluate(eval_episodes)["return_standard"]
