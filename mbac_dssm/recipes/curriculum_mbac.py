@@ -175,6 +175,8 @@ def stage(folder: Path, **values) -> dict:
 OWN_FIELDS = ("env", "method", "init_from", "agent_from", "agent_from_reward", "env_steps",
               "stop_return", "minutes", "out", "seed", "preset", "threads", "progress")
 """MBAC fields the curriculum sets itself (its own flags name them)"""
+PIXEL_OWN_FIELDS = (*OWN_FIELDS, "run_name", "eval_every")
+"""... and those --pixel-args may not name either (the pixel stage's own flags set them)"""
 
 
 def stage_flags(argv: str, flag: str, own: tuple[str, ...] = OWN_FIELDS) -> dict:
@@ -216,8 +218,7 @@ def main(cfg: Config) -> dict:
     out = Path(cfg.out)
     common = dict(seed=cfg.seed, preset=cfg.preset, threads=cfg.threads, progress=cfg.progress,
                   **stage_flags(cfg.stage_args, "--stage-args"))
-    pixel_only = stage_flags(cfg.pixel_args, "--pixel-args", (*OWN_FIELDS, "run_name",
-                                                               "eval_every"))
+    pixel_only = stage_flags(cfg.pixel_args, "--pixel-args", PIXEL_OWN_FIELDS)
     name = common.pop("run_name", None) or out.name  # the stages log as <name>-state, -pixels
     # 1. the base task: the system's raw state (angles, no velocities)
     state = stage(out / "state", env=f"{cfg.system}-state", env_steps=cfg.state_env_steps,
@@ -256,10 +257,8 @@ def cli(argv=None) -> dict:
                                         "pixel_warmup_updates", "pixel_warmup_restarts",
                                         "noise_ramp_updates"),
                      positive=("lambda_rec_step",), unit=("pixel_imagine_reward_share",))
-        pixel = {"warmup_restarts": cfg.pixel_warmup_restarts,
-                 "initial_phase_kl_z": cfg.initial_phase_kl_z,
-                 **stage_flags(cfg.stage_args, "--stage-args"),
-                 **given_flags(MBACConfig, shlex.split(cfg.pixel_args))}
+        pixel = pixel_stage_values(cfg, "", "", stage_flags(cfg.stage_args, "--stage-args"),
+                                   stage_flags(cfg.pixel_args, "--pixel-args", PIXEL_OWN_FIELDS))
         if pixel["warmup_restarts"] and not pixel["initial_phase_kl_z"]:
             raise ConfigError("--no-initial-phase-kl-z: give --pixel-warmup-restarts 0 too (a "
                               "restart compares the warm-up's KL_z with the base's, and a warm-up "
