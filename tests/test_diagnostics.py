@@ -111,6 +111,28 @@ def test_a_linear_probe_reads_what_z_holds_linearly_and_nothing_from_noise():
     assert abs(blind["angle"]) < 0.05 and abs(blind["velocity"]) < 0.05
 
 
+def test_a_knn_probe_reads_what_z_holds_in_any_smooth_form_where_a_linear_one_does_not():
+    """knn_probe_r2: z = the angle itself (a scalar, not its cos and sin) holds the angle, which
+    no linear map turns into (cos, sin) of a full turn; the nearest neighbours read it at R² ~1.
+    Noise scores ~0 either way, and a bad k is refused."""
+    from mbac_dssm.evaluation.metrics import knn_probe_r2, linear_probe_r2
+
+    g = torch.Generator().manual_seed(0)
+    state = torch.stack([torch.rand(40, 50, generator=g) * 6.28 - 3.14,
+                         torch.randn(40, 50, generator=g)], dim=-1)
+    names = ["theta", "theta_dot"]
+    folded = torch.stack([state[..., 0], state[..., 1] ** 3], dim=-1)  # angle raw, ω cubed
+    args = (folded[:20], state[:20], folded[20:], state[20:], names)
+    linear, knn = linear_probe_r2(*args), knn_probe_r2(*args, k=5)
+    assert linear["angle"] < 0.35 and knn["angle"] > 0.95
+    assert linear["velocity"] < 0.65 and knn["velocity"] > 0.95
+    noise = torch.randn(40, 50, 2, generator=g)
+    blind = knn_probe_r2(noise[:20], state[:20], noise[20:], state[20:], names, k=20)
+    assert abs(blind["angle"]) < 0.1 and abs(blind["velocity"]) < 0.1  # ~ -1/k: k draws' mean
+    with pytest.raises(ValueError, match="k must be at least 1"):
+        knn_probe_r2(*args, k=0)
+
+
 def test_precision_by_band_puts_a_filter_error_and_its_action_gap_in_the_band_it_is_in():
     """A z that reads the angle 2° off only within 8° of upright: that band's angle error is 2°
     and the others' 0; an actor on the angle (a bang-bang one near the top) moves only there, and
@@ -171,10 +193,17 @@ def test_the_latent_probe_reads_the_runs_replay_as_its_trajectories(tiny_run, ca
         assert (data["step"] == torch.arange(20)).all()
         assert data["episode"][:, 0].tolist() == sorted(set(data["episode"][:, 0].tolist()))
         r2 = latent_probe(agent, trajectories=4, skip=2)
+        both = latent_probe(agent, trajectories=4, skip=2, levels=("z", "y"),
+                            reads=("linear", "knn"))
+        with pytest.raises(ValueError, match="unknown level or read"):
+            latent_probe(agent, trajectories=4, levels=("x",))
     assert set(r2) == {"angle", "velocity", "velocity_rotating"}
     assert all(v <= 1.0 for v in r2.values())
+    assert len(both) == 12 and both["z/linear/angle"] == r2["angle"]
     main(["latent_probe", str(tiny_run), "--trajectories", "4"])
-    assert "velocity               R² " in capsys.readouterr().out
+    out = capsys.readouterr().out.splitlines()
+    assert out[1].split() == ["R²", "z", "linear", "z", "knn", "y", "linear", "y", "knn"]
+    assert [line.split()[0] for line in out[2:]] == ["angle", "velocity", "velocity_rotating"]
 
 
 def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alone(

@@ -11,15 +11,22 @@ trajectory and prints its R² on the others
 velocities as they are, and each angular velocity ω also as the rotating vector ω · (cos, sin) of
 its angle, the way a latent space that puts the angle on a circle can hold it), leaving out each
 trajectory's first ``--skip`` steps (the filter's start).
+
+Beside the linear read it prints a k-nearest-neighbour one (:func:`~mbac_dssm.evaluation.metrics.
+knn_probe_r2`: the quantity held in any smooth form), and both for the frame level too, y = the
+observation encoder's mean: a quantity that y holds and z does not is lost between the encoder
+and the filter (the measurement q_meas(z | y) and its fusion with the transition), not in the
+frames' encoder.
 """
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 
 from mbac_dssm.agents.mbac import MBACAgent
 from mbac_dssm.diagnostics.common import diagnostic_parser, resumed_copy
 from mbac_dssm.envs import get_task
-from mbac_dssm.evaluation.metrics import filtered_latents, linear_probe_r2
+from mbac_dssm.evaluation.metrics import filtered_latents, knn_probe_r2, linear_probe_r2
 
 
 def replay_trajectories(agent: MBACAgent) -> TensorDictBase:
@@ -39,18 +46,47 @@ def replay_trajectories(agent: MBACAgent) -> TensorDictBase:
     return trajectories
 
 
-def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5) -> dict[str, float]:
-    """Validation R² of a linear probe from the world model's z to each hidden quantity of the
+LEVELS = ("z", "y")
+READS = {"linear": linear_probe_r2, "knn": knn_probe_r2}
+
+
+@torch.no_grad()
+def frame_latents(agent: MBACAgent, data: TensorDictBase, batch_size: int = 64) -> torch.Tensor:
+    """The observation encoder's means ``y`` ``[N, T, d_y]`` of ``[N, T]`` trajectories."""
+    wm, key = agent.world_model, agent.obs_key
+    return torch.cat([wm.encode(data[i:i + batch_size].get(key).to(agent.cfg.device)).loc.cpu()
+                      for i in range(0, data.shape[0], batch_size)])
+
+
+def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5, *,
+                 levels: tuple[str, ...] = ("z",), reads: tuple[str, ...] = ("linear",)
+                 ) -> dict[str, float]:
+    """Validation R² of a probe from the world model's latents to each hidden quantity of the
     run's task, on the last ``trajectories`` replayed trajectories (fitted on the even ones,
-    scored on the odd ones)."""
+    scored on the odd ones): ``{name: R²}`` for the one level and read asked for (the default:
+    z, linear), else ``{"level/read/name": R²}`` for each of ``levels`` (``z``: the filter's
+    posterior mean; ``y``: the observation encoder's mean) and ``reads`` (``linear``, ``knn``).
+    """
+    unknown = sorted(set(levels) - set(LEVELS)) + sorted(set(reads) - set(READS))
+    if unknown:
+        raise ValueError(f"unknown level or read {unknown}: levels {list(LEVELS)}, reads "
+                         f"{list(READS)}")
     data = replay_trajectories(agent)[-trajectories:]
     if data.shape[0] < 2:
         raise ValueError(f"need at least 2 trajectories in the replay, got {data.shape[0]}")
-    z = filtered_latents(agent.world_model, data, agent.obs_key, device=agent.cfg.device)
     state = data["physics_state"]
     names = list(get_task(agent.cfg.env).physics_names)
-    return linear_probe_r2(z[0::2], state[0::2], z[1::2], state[1::2], names, skip=skip,
-                           rotating=True)
+    out = {}
+    for level in levels:
+        lat = (filtered_latents(agent.world_model, data, agent.obs_key, device=agent.cfg.device)
+               if level == "z" else frame_latents(agent, data))
+        for read in reads:
+            r2 = READS[read](lat[0::2], state[0::2], lat[1::2], state[1::2], names, skip=skip,
+                             rotating=True)
+            out.update({f"{level}/{read}/{n}": v for n, v in r2.items()})
+    if len(levels) == len(reads) == 1:
+        return {key.rsplit("/", 1)[1]: v for key, v in out.items()}
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -62,13 +98,17 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     with resumed_copy(args.run) as agent:
         try:
-            r2 = latent_probe(agent, args.trajectories, args.skip)
+            r2 = latent_probe(agent, args.trajectories, args.skip, levels=LEVELS,
+                              reads=tuple(READS))
         except ValueError as error:
             raise SystemExit(f"error: {error}") from None
         print(f"{args.run}: {agent.cfg.env}, d_z {agent.cfg.d_z}, at {agent.env_steps} env steps "
               f"(the last {args.trajectories} replayed trajectories, half fitted, half scored)")
-    for name, value in r2.items():
-        print(f"  {name:22s} R² {value:.3f}")
+    columns = [(level, read) for level in LEVELS for read in READS]
+    print(f"  {'R²':22s}" + "".join(f"{level + ' ' + read:>12s}" for level, read in columns))
+    for name in dict.fromkeys(key.rsplit("/", 1)[1] for key in r2):
+        print(f"  {name:22s}" + "".join(f"{r2[f'{level}/{read}/{name}']:12.3f}"
+                                         for level, read in columns))
 
 
 if __name__ == "__main__":

@@ -126,6 +126,32 @@ def linear_probe_r2(z_train: torch.Tensor, s_train: torch.Tensor, z_val: torch.T
     return {name: r2_score(zv1 @ fit_linear_probe(zt, tt[name]), tv[name]) for name in tt}
 
 
+def knn_probe_r2(z_train: torch.Tensor, s_train: torch.Tensor, z_val: torch.Tensor,
+                 s_val: torch.Tensor, physics_names: list[str], *, skip: int = 0,
+                 rotating: bool = False, k: int = 5, chunk: int = 2048) -> dict[str, float]:
+    """:func:`linear_probe_r2`'s R², read by ``k``-nearest-neighbour regression instead of a
+    linear map: each validation step's target is the mean of those of its ``k`` nearest training
+    steps in z (each coordinate standardised by the training steps' spread).
+
+    A latent that holds a quantity in any smooth form scores near 1 here and may score far
+    lower linearly (a curved or folded embedding); one that does not hold it scores ~0 or below
+    either way. The two together tell "not in z" from "in z, not linearly".
+    """
+    if k < 1:
+        raise ValueError(f"k must be at least 1, got {k}")
+    flat = lambda t: t[:, skip:].reshape(-1, t.shape[-1]).double()  # noqa: E731
+    zt, zv = flat(z_train), flat(z_val)
+    if zt.shape[0] < k:
+        raise ValueError(f"need at least k={k} training steps, got {zt.shape[0]}")
+    mean, std = zt.mean(0), zt.std(0).clamp_min(1e-9)
+    zt, zv = (zt - mean) / std, (zv - mean) / std
+    nearest = torch.cat([torch.cdist(zv[i:i + chunk], zt).topk(k, largest=False).indices
+                         for i in range(0, zv.shape[0], chunk)])
+    tt = probe_targets(flat(s_train), physics_names, rotating=rotating)
+    tv = probe_targets(flat(s_val), physics_names, rotating=rotating)
+    return {name: r2_score(tt[name].double()[nearest].mean(1), tv[name]) for name in tt}
+
+
 PENDULUM_BANDS = ((-1.01, 0.97), (0.97, 0.99), (0.99, 1.01))
 """bands of cos θ (θ = 0 upright): the swing, the edge (8°–14°, where the motor stops holding the
 pole at ~12°), the rewarded band (within 8°)"""
