@@ -199,11 +199,15 @@ def test_the_latent_probe_reads_the_runs_replay_as_its_trajectories(tiny_run, ca
             latent_probe(agent, trajectories=4, levels=("x",))
     assert set(r2) == {"angle", "velocity", "velocity_rotating"}
     assert all(v <= 1.0 for v in r2.values())
-    assert len(both) == 12 and both["z/linear/angle"] == r2["angle"]
+    assert len(both) == 12 and both["z/linear/angle"] == pytest.approx(r2["angle"], abs=1e-9)
     main(["latent_probe", str(tiny_run), "--trajectories", "4"])
     out = capsys.readouterr().out.splitlines()
-    assert out[1].split() == ["R²", "z", "linear", "z", "knn", "y", "linear", "y", "knn"]
-    assert [line.split()[0] for line in out[2:]] == ["angle", "velocity", "velocity_rotating"]
+    out = out[next(i for i, line in enumerate(out) if line.split()[:1] == ["R²"]):]  # the table
+    assert out[0].split() == ["R²", *(w for level in ("y", "meas", "z")
+                                      for w in (level, "linear", level, "knn"))]
+    assert [line.split()[0] for line in out[1:4]] == ["angle", "velocity", "velocity_rotating"]
+    shares = [float(v) for v in out[4].split(":")[1].split()]  # one per dimension of z, in [0, 1]
+    assert len(shares) == 3 and all(0.0 <= v <= 1.0 for v in shares)
 
 
 def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alone(

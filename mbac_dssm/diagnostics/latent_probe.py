@@ -13,10 +13,11 @@ its angle, the way a latent space that puts the angle on a circle can hold it), 
 trajectory's first ``--skip`` steps (the filter's start).
 
 Beside the linear read it prints a k-nearest-neighbour one (:func:`~mbac_dssm.evaluation.metrics.
-knn_probe_r2`: the quantity held in any smooth form), and both for the frame level too, y = the
-observation encoder's mean: a quantity that y holds and z does not is lost between the encoder
-and the filter (the measurement q_meas(z | y) and its fusion with the transition), not in the
-frames' encoder.
+knn_probe_r2`: the quantity held in any smooth form), and both at each level an observation
+passes (:data:`LEVELS`: the encoder's y, the measurement q_meas(z | y), the fused z), with the
+measurement's share of the fusion per dimension of z: a quantity that y and the measurement hold
+and z does not is lost in the fusion, where the transition's prediction outweighs the
+measurement (a share near 0: that dimension runs open loop).
 """
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ from tensordict import TensorDictBase
 from mbac_dssm.agents.mbac import MBACAgent
 from mbac_dssm.diagnostics.common import diagnostic_parser, resumed_copy
 from mbac_dssm.envs import get_task
-from mbac_dssm.evaluation.metrics import filtered_latents, knn_probe_r2, linear_probe_r2
+from mbac_dssm.evaluation.metrics import knn_probe_r2, linear_probe_r2
 
 
 def replay_trajectories(agent: MBACAgent) -> TensorDictBase:
@@ -46,16 +47,33 @@ def replay_trajectories(agent: MBACAgent) -> TensorDictBase:
     return trajectories
 
 
-LEVELS = ("z", "y")
+LEVELS = ("y", "meas", "z")
+"""the latents a probe reads, in the order an observation passes them: ``y`` the observation
+encoder's mean, ``meas`` the measurement q_meas(z | y)'s mean, ``z`` the filter's posterior mean
+(q_meas fused with the transition's prediction)"""
 READS = {"linear": linear_probe_r2, "knn": knn_probe_r2}
 
 
 @torch.no_grad()
-def frame_latents(agent: MBACAgent, data: TensorDictBase, batch_size: int = 64) -> torch.Tensor:
-    """The observation encoder's means ``y`` ``[N, T, d_y]`` of ``[N, T]`` trajectories."""
-    wm, key = agent.world_model, agent.obs_key
-    return torch.cat([wm.encode(data[i:i + batch_size].get(key).to(agent.cfg.device)).loc.cpu()
-                      for i in range(0, data.shape[0], batch_size)])
+def filter_levels(agent: MBACAgent, data: TensorDictBase, batch_size: int = 64
+                  ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """The :data:`LEVELS` of ``[N, T]`` trajectories filtered by the run's world model (means,
+    deterministic), ``{level: [N, T, d]}``, and the measurement's share of the fusion per latent
+    dimension, ``σ_trans² / (σ_trans² + σ_meas²)`` (the weight of q_meas's mean in the
+    posterior's), its median over the steps after the first ``[d_z]``: near 0 on a dimension
+    the filter runs open loop, its transition's prediction alone."""
+    wm, key, device = agent.world_model, agent.obs_key, agent.cfg.device
+    levels, shares = {name: [] for name in LEVELS}, []
+    for i in range(0, data.shape[0], batch_size):
+        part = data[i:i + batch_size].to(device)
+        out = wm.filter(part.get(key), part.get("action"), sample_latents=False)
+        meas_loc, meas_scale = wm.z_encoder(out.y_loc)
+        for name, value in zip(LEVELS, (out.y_loc, meas_loc, out.z_loc)):
+            levels[name].append(value.cpu())
+        prior = out.prior_scale[:, 1:].pow(2)
+        shares.append((prior / (prior + meas_scale[:, 1:].pow(2))).flatten(0, 1).cpu())
+    return ({name: torch.cat(v) for name, v in levels.items()},
+            torch.cat(shares).median(0).values)
 
 
 def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5, *,
@@ -64,22 +82,20 @@ def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5, *,
     """Validation R² of a probe from the world model's latents to each hidden quantity of the
     run's task, on the last ``trajectories`` replayed trajectories (fitted on the even ones,
     scored on the odd ones): ``{name: R²}`` for the one level and read asked for (the default:
-    z, linear), else ``{"level/read/name": R²}`` for each of ``levels`` (``z``: the filter's
-    posterior mean; ``y``: the observation encoder's mean) and ``reads`` (``linear``, ``knn``).
+    z, linear), else ``{"level/read/name": R²}`` for each of ``levels`` (:data:`LEVELS`) and
+    ``reads`` (``linear``, ``knn``).
     """
     unknown = sorted(set(levels) - set(LEVELS)) + sorted(set(reads) - set(READS))
     if unknown:
         raise ValueError(f"unknown level or read {unknown}: levels {list(LEVELS)}, reads "
                          f"{list(READS)}")
-    data = replay_trajectories(agent)[-trajectories:]
-    if data.shape[0] < 2:
-        raise ValueError(f"need at least 2 trajectories in the replay, got {data.shape[0]}")
+    data = probed_trajectories(agent, trajectories)
+    latents, _ = filter_levels(agent, data)
     state = data["physics_state"]
     names = list(get_task(agent.cfg.env).physics_names)
     out = {}
     for level in levels:
-        lat = (filtered_latents(agent.world_model, data, agent.obs_key, device=agent.cfg.device)
-               if level == "z" else frame_latents(agent, data))
+        lat = latents[level]
         for read in reads:
             r2 = READS[read](lat[0::2], state[0::2], lat[1::2], state[1::2], names, skip=skip,
                              rotating=True)
@@ -87,6 +103,14 @@ def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5, *,
     if len(levels) == len(reads) == 1:
         return {key.rsplit("/", 1)[1]: v for key, v in out.items()}
     return out
+
+
+def probed_trajectories(agent: MBACAgent, trajectories: int) -> TensorDictBase:
+    """The replay's last ``trajectories`` trajectories (at least 2)."""
+    data = replay_trajectories(agent)[-trajectories:]
+    if data.shape[0] < 2:
+        raise ValueError(f"need at least 2 trajectories in the replay, got {data.shape[0]}")
+    return data
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -100,6 +124,7 @@ def main(argv: list[str] | None = None) -> None:
         try:
             r2 = latent_probe(agent, args.trajectories, args.skip, levels=LEVELS,
                               reads=tuple(READS))
+            _, share = filter_levels(agent, probed_trajectories(agent, args.trajectories))
         except ValueError as error:
             raise SystemExit(f"error: {error}") from None
         print(f"{args.run}: {agent.cfg.env}, d_z {agent.cfg.d_z}, at {agent.env_steps} env steps "
@@ -109,6 +134,8 @@ def main(argv: list[str] | None = None) -> None:
     for name in dict.fromkeys(key.rsplit("/", 1)[1] for key in r2):
         print(f"  {name:22s}" + "".join(f"{r2[f'{level}/{read}/{name}']:12.3f}"
                                          for level, read in columns))
+    print("  the measurement's share of the fusion per dimension of z (median): "
+          + " ".join(f"{v:.3f}" for v in share.tolist()))
 
 
 if __name__ == "__main__":
