@@ -317,6 +317,7 @@ def precision_by_band(theta: torch.Tensor, omega: torch.Tensor, z: torch.Tensor,
     return rows
 
 
+@torch.no_grad()
 def latent_alignment(world_model: MultiLevelDVBF, base_model: MultiLevelDVBF,
                      episodes: TensorDictBase, obs_key: str, *, skip: int | None = None,
                      domain: str = "pendulum") -> dict[str, float]:
