@@ -177,6 +177,13 @@ def test_initial_phase_measurement_adds_the_measurement_path_to_the_initial_phas
     out = loss(batch.clone())
     assert "rec_meas" not in out.keys()
     torch.testing.assert_close(out["loss_rec"], out["rec"] * loss.rewo.lambda_rec)
+    with pytest.raises(ValueError, match="needs initial_phase_measurement"):
+        DVBFLoss(wm, REWO(zeta_rec=0.0), measurement_draws=True)
+    from mbac_dssm.agents.mbac import MBACConfig
+    from mbac_dssm.cli import ConfigError
+    with pytest.raises(ConfigError, match="give --initial-phase-measurement too"):
+        MBACConfig(measurement_draws=True).validate()
+    MBACConfig(measurement_draws=True, initial_phase_measurement=True).validate()
 
 
 def test_noise_ramp_eases_the_switch_from_means_to_draws_linearly():

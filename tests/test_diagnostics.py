@@ -234,6 +234,7 @@ def test_warmup_alignment_replays_a_transferred_runs_warm_up_from_its_config_alo
     assert rows[0]["identity_r2"] > 0.99 and rows[0]["angle_err"] < rows[0]["base_angle_err"] + 1
     assert {"rec", "kl_z", "initial_phase", "lambda_rec", "linear_r2",
             "y_saturation"} <= set(rows[0])
+    assert len(rows[0]["meas_share"]) == 3 and all(0 <= v <= 1 for v in rows[0]["meas_share"])
     assert sorted(p.name for p in run.iterdir()) == ["config.json"]
     with pytest.raises(SystemExit, match="not an MBAC field"):
         main(["warmup_alignment", str(run), "--set", "no_such_field=1"])

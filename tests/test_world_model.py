@@ -268,6 +268,34 @@ def test_measurement_reconstruction_skips_the_fusion_and_the_transition():
     assert all(p.grad is not None for p in wm.y_encoder.parameters())
 
 
+def test_measurement_draws_reconstruct_through_a_draw_of_q_meas_and_teach_its_scale():
+    """With measurement_draws the measurement's reconstruction goes through z = μ_meas + σ_meas ε
+    (y still its mean), so σ_meas gets a gradient; through the means it gets none, and the
+    bound's own terms are the same either way."""
+    wm = small(d_y=4, d_z=3)
+    x, u = torch.randn(4, 6, 2), torch.rand(4, 6, 1)
+    torch.manual_seed(1)
+    terms = wm.elbo(x, u, sample_latents=False, measurement_rec=True,
+                    measurement_draws=True).terms
+    assert terms.rec == wm.elbo(x, u, sample_latents=False).terms.rec
+    m_loc, m_scale = wm.z_encoder(wm.encode(x).loc)
+    torch.manual_seed(1)  # the filter takes means: the measurement's is the first draw
+    x_hat = wm.x_decoder(wm.y_decoder(m_loc + m_scale * torch.randn_like(m_loc))[0])
+    sigma = wm.config.obs_scale
+    nll = (0.5 * ((x - x_hat) / sigma) ** 2 + torch.log(torch.tensor(sigma))
+           + 0.5 * torch.log(torch.tensor(2 * torch.pi))).sum(-1).mean()
+    torch.testing.assert_close(terms.rec_meas, nll)
+
+    def scale_head_grad(draws: bool) -> float:
+        wm.zero_grad()
+        wm.elbo(x, u, sample_latents=False, measurement_rec=True,
+                measurement_draws=draws).terms.rec_meas.backward()
+        head = wm.z_encoder.net[-1]  # rows d_z: give the raw scale
+        return float(head.weight.grad[3:].abs().sum() + head.bias.grad[3:].abs().sum())
+
+    assert scale_head_grad(False) == 0.0 and scale_head_grad(True) > 0.0
+
+
 def test_a_sharp_transition_starves_the_frame_encoder_and_the_measurement_path_feeds_it():
     # the curriculum's pixel stage: the base's frozen transition (σ ≈ 0.01) fused with a fresh,
     # vague measurement (σ ≈ 1) leaves the y-encoder a sliver of the gradient

@@ -106,6 +106,10 @@ class WorldModelTrainingConfig:
     """during REWO's initial phase, also reconstruct through the measurement q_meas(z | y) alone,
     without the fusion (docs/method.md): the frame encoder's whole gradient when a sharp, frozen
     transition would leave it a few per cent"""
+    measurement_draws: bool = False
+    """with --initial-phase-measurement, that reconstruction draws z from q_meas(z | y) even
+    under --initial-phase-means, so that q_meas learns how sharply the observations fix each
+    dimension of z, and the fusion weighs it by that beside a sharp transition (docs/method.md)"""
     initial_phase_kl_z: bool = False
     """during REWO's initial phase, also minimise KL_z (the posterior held to the transition's
     prediction, KL_y still off): beside a base's transition it pins z to the base's coordinates,
@@ -171,8 +175,8 @@ class WorldModelTrainingConfig:
           "grad_clip", "conv_precision", "mlp_precision")),
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
          ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate", "lambda_rec_step",
-          "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
-          "noise_ramp_updates")),
+          "initial_phase_means", "initial_phase_measurement", "measurement_draws",
+          "initial_phase_kl_z", "noise_ramp_updates")),
         ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
          "that holds ψ near it (§3.2.1)",
          ("psi_lr_scale", "new_lr_scale", "freeze", "init_task_parts", "action_gain",
@@ -185,7 +189,8 @@ class WorldModelTrainingConfig:
                                                 "initial_phase_measurement", "new_lr_scale",
                                                 "action_gain", "action_gain_fixed",
                                                 "init_task_parts", "initial_phase_kl_z",
-                                                "lambda_rec_step", "noise_ramp_updates")
+                                                "lambda_rec_step", "noise_ramp_updates",
+                                                "measurement_draws")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {"initial_phase_measurement_every": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the
@@ -232,6 +237,9 @@ class WorldModelTrainingConfig:
             raise ConfigError(f"--action-gain-fixed must be above 0, got {self.action_gain_fixed}")
         if self.init_from and not Path(self.init_from).is_file():
             raise ConfigError(f"--init-from {self.init_from}: no such checkpoint")
+        if self.measurement_draws and not self.initial_phase_measurement:
+            raise ConfigError("--measurement-draws draws the measurement's own reconstruction in "
+                              "REWO's initial phase: give --initial-phase-measurement too")
 
     def world_model_config(self, obs_shape: tuple[int, ...], action_dim: int
                            ) -> WorldModelConfig:
@@ -287,7 +295,8 @@ def build_world_model_training(cfg: WorldModelTrainingConfig, obs_shape: tuple[i
     loss = DVBFLoss(world_model, rewo, initial_phase_means=cfg.initial_phase_means,
                     initial_phase_measurement=cfg.initial_phase_measurement,
                     initial_phase_kl_z=cfg.initial_phase_kl_z,
-                    noise_ramp_updates=cfg.noise_ramp_updates)
+                    noise_ramp_updates=cfg.noise_ramp_updates,
+                    measurement_draws=cfg.measurement_draws)
     loss.set_keys(observation=obs_key)
     curriculum = None
     if cfg.method == "bu":

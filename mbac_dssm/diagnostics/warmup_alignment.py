@@ -8,7 +8,9 @@ Replays the world-model warm-up of the run in the folder from its ``config.json`
 base, seed and every value; ``--set FIELD=VALUE`` changes one, e.g. the lever under test) in a
 temporary folder: the random warm-up data, then ``--updates`` world-model updates. Every
 ``--every`` updates it prints a JSON row: the reconstruction, KL_z (how far the latent is from
-what the transition foresees), REWO's phase and λ_rec, and
+what the transition foresees), REWO's phase and λ_rec, the measurement's share of the fusion per
+dimension of z (``meas_share``: :func:`~mbac_dssm.diagnostics.latent_probe.filter_levels`; near 0
+the filter runs open loop there), and
 :func:`mbac_dssm.evaluation.metrics.latent_alignment` of the model against its base on the
 random-action episodes :func:`mbac_dssm.agents.transfer.transfer_alignment` plays (identity R²:
 1 where z is the base's z, which the carried-over actor, critic and reward model need). With
@@ -28,6 +30,7 @@ from mbac_dssm.agents.mbac import MBACAgent, MBACConfig
 from mbac_dssm.agents.transfer import alignment_episodes, world_model_of
 from mbac_dssm.cli import config_from_dict
 from mbac_dssm.diagnostics.common import diagnostic_parser
+from mbac_dssm.diagnostics.latent_probe import filter_levels
 from mbac_dssm.envs import get_task
 from mbac_dssm.evaluation.metrics import latent_alignment
 
@@ -62,10 +65,12 @@ def warmup_rows(cfg: MBACConfig, updates: int, every: int, *, eval_every: int = 
             with torch.no_grad():
                 aligned = latent_alignment(model, base_model, played, obs_key,
                                            domain=get_task(cfg.env).domain)
+                share = filter_levels(agent, played)[1]
             model.train()
             row = {"update": n, "rec": logs["rec"], "kl_z": logs["kl_z"],
                    "initial_phase": agent.rewo.initial_phase,
-                   "lambda_rec": agent.rewo.lambda_rec, **aligned}
+                   "lambda_rec": agent.rewo.lambda_rec,
+                   "meas_share": [round(v, 4) for v in share.tolist()], **aligned}
             if eval_every and n % eval_every == 0:
                 row["eval_return"] = agent.evaluate(eval_episodes)["return_standard"]
             yield row

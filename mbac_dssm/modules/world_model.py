@@ -428,7 +428,8 @@ class MultiLevelDVBF(nn.Module):
 
     # -- the loss terms -----------------------------------------------------------------------
     def elbo(self, x: torch.Tensor, action: torch.Tensor, *,
-             sample_latents: bool | float = True, measurement_rec: bool = False) -> ELBO:
+             sample_latents: bool | float = True, measurement_rec: bool = False,
+             measurement_draws: bool = False) -> ELBO:
         """The multi-level ELBO's terms (Appendix A.1) for a ``[B, T]`` batch, per step, and the
         posterior latents they were computed on.
 
@@ -439,7 +440,10 @@ class MultiLevelDVBF(nn.Module):
         ``sample_latents=False`` replaces every draw by its mean (a deterministic surrogate), a
         number in (0, 1) scales every draw's standard deviation by it (the KLs are unchanged).
         ``measurement_rec=True`` also reconstructs through the measurement alone, ``x → y →
-        z ~ q_meas(z | y) → ŷ → x̂`` (:attr:`ELBOTerms.rec_meas`; not part of the bound).
+        z ~ q_meas(z | y) → ŷ → x̂`` (:attr:`ELBOTerms.rec_meas`; not part of the bound), with
+        ``measurement_draws=True`` through a draw of q_meas even where ``sample_latents`` takes
+        the means: q_meas's standard deviations then learn from that reconstruction how sharply
+        the observations fix each dimension of z.
         """
         target = self.preprocess(x)  # once: filter's own preprocess is then a no-op
         out = self.filter(target, action, sample_latents=sample_latents)
@@ -448,7 +452,7 @@ class MultiLevelDVBF(nn.Module):
         y_hat = sample(y_hat_loc, y_hat_scale, noise) if noise else y_hat_loc
         x_loc = self.x_decoder(y_hat)
         rec = gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims)
-        rec_meas = (self._measurement_rec(target, out.y, sample_latents)
+        rec_meas = (self._measurement_rec(target, out.y, sample_latents, measurement_draws)
                     if measurement_rec else None)
         kl_y = kl_diag_gaussians(out.y_loc, out.y_scale, y_hat_loc, y_hat_scale)
         kl_z = torch.cat([kl_to_standard_normal(out.z_loc[:, :1], out.z_scale[:, :1]),
@@ -456,11 +460,12 @@ class MultiLevelDVBF(nn.Module):
                                             out.prior_loc[:, 1:], out.prior_scale[:, 1:])], dim=1)
         return ELBO(ELBOTerms(rec.mean(), kl_z.mean(), kl_y.mean(), rec_meas), out.z)
 
-    def _measurement_rec(self, target: torch.Tensor, y: torch.Tensor, sample_latents: bool
-                         ) -> torch.Tensor:
-        """Mean NLL of ``target`` reconstructed through ``q_meas(z | y)`` alone (every step)."""
+    def _measurement_rec(self, target: torch.Tensor, y: torch.Tensor, sample_latents: bool,
+                         draws: bool = False) -> torch.Tensor:
+        """Mean NLL of ``target`` reconstructed through ``q_meas(z | y)`` alone (every step): a
+        draw of z (with ``sample_latents`` or ``draws``) or its mean."""
         m_loc, m_scale = self.z_encoder(y)
-        z = sample(m_loc, m_scale) if sample_latents else m_loc
+        z = sample(m_loc, m_scale) if sample_latents or draws else m_loc
         x_loc = self.decode(z, sample_y=sample_latents)
         return gaussian_nll(target, x_loc, self.config.obs_scale, self.obs_event_dims).mean()
 

@@ -50,6 +50,14 @@ class DVBFLoss(LossModule):
             encoder ~3 % of the latent and its gradient; this term gives it all of it, while the
             shared y-decoder keeps both paths in one coordinate system. REWO's threshold is still
             read on the fused ``rec``; the main phase drops the term.
+        measurement_draws: with ``initial_phase_measurement``, that term reconstructs through a
+            draw of q_meas even while ``initial_phase_means`` takes the means elsewhere: q_meas's
+            standard deviations then learn how sharply the frames fix each dimension of z,
+            which the means leave where they started. Beside a sharp transition the fusion
+            weighs the measurement by them; one left at its start (σ ≈ 0.3–0.4 against a
+            base's σ_trans ≈ 0.03) gets ~1 % of the posterior, and the filter runs open loop on
+            what the frames show (docs/results.md, "Why the pixel cart-pole's latent leaves out
+            the pole").
         initial_phase_kl_z: in REWO's initial phase, also minimise ``kl_z`` (weight 1; ``kl_y``
             stays off): the posterior held to the transition's prediction. Reconstruction alone
             is met by fresh decoders in any coordinates of z; beside a base's transition (frozen
@@ -92,13 +100,18 @@ class DVBFLoss(LossModule):
 
     def __init__(self, world_model: MultiLevelDVBF, rewo: REWO, *,
                  initial_phase_means: bool = False, initial_phase_measurement: bool = False,
-                 initial_phase_kl_z: bool = False, noise_ramp_updates: int = 0):
+                 initial_phase_kl_z: bool = False, noise_ramp_updates: int = 0,
+                 measurement_draws: bool = False):
         super().__init__()
         self.world_model = world_model
         self.rewo = rewo
         self.initial_phase_means = bool(initial_phase_means)
         self.initial_phase_measurement = bool(initial_phase_measurement)
         self.initial_phase_kl_z = bool(initial_phase_kl_z)
+        if measurement_draws and not initial_phase_measurement:
+            raise ValueError("measurement_draws draws the measurement's own reconstruction: it "
+                             "needs initial_phase_measurement")
+        self.measurement_draws = bool(measurement_draws)
         if noise_ramp_updates < 0:
             raise ValueError(f"noise_ramp_updates must be at least 0, got {noise_ramp_updates}")
         self.noise_ramp_updates = int(noise_ramp_updates)
@@ -118,7 +131,8 @@ class DVBFLoss(LossModule):
         initial = self.rewo.initial_phase
         measurement = self.initial_phase_measurement and initial
         terms, z = self.world_model.elbo(x, u, sample_latents=self.draw_noise(),
-                                         measurement_rec=measurement)
+                                         measurement_rec=measurement,
+                                         measurement_draws=self.measurement_draws)
         tensordict.set(self.tensor_keys.posterior, z)
         w_rec, w_kl = self.rewo.weights()
         w_kl_z = 1.0 if initial and self.initial_phase_kl_z else w_kl
