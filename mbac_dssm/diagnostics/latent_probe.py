@@ -90,7 +90,12 @@ def latent_probe(agent: MBACAgent, trajectories: int = 200, skip: int = 5, *,
         raise ValueError(f"unknown level or read {unknown}: levels {list(LEVELS)}, reads "
                          f"{list(READS)}")
     data = probed_trajectories(agent, trajectories)
-    latents, _ = filter_levels(agent, data)
+    return probe_levels(agent, data, filter_levels(agent, data)[0], skip, levels, reads)
+
+
+def probe_levels(agent: MBACAgent, data: TensorDictBase, latents: dict[str, torch.Tensor],
+                 skip: int, levels: tuple[str, ...], reads: tuple[str, ...]) -> dict[str, float]:
+    """:func:`latent_probe`'s R² from ``latents`` (:func:`filter_levels` of ``data``)."""
     state = data["physics_state"]
     names = list(get_task(agent.cfg.env).physics_names)
     out = {}
@@ -122,9 +127,9 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     with resumed_copy(args.run) as agent:
         try:
-            r2 = latent_probe(agent, args.trajectories, args.skip, levels=LEVELS,
-                              reads=tuple(READS))
-            _, share = filter_levels(agent, probed_trajectories(agent, args.trajectories))
+            data = probed_trajectories(agent, args.trajectories)
+            latents, share = filter_levels(agent, data)  # once for every level, read and share
+            r2 = probe_levels(agent, data, latents, args.skip, LEVELS, tuple(READS))
         except ValueError as error:
             raise SystemExit(f"error: {error}") from None
         print(f"{args.run}: {agent.cfg.env}, d_z {agent.cfg.d_z}, at {agent.env_steps} env steps "
