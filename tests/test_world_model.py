@@ -317,6 +317,35 @@ def test_a_sharp_transition_starves_the_frame_encoder_and_the_measurement_path_f
     assert encoder_grad(True) > 3 * encoder_grad(False)  # 5× here
 
 
+def test_the_filter_scale_floor_widens_the_fusions_prior_in_quadrature_and_not_imagination():
+    torch.manual_seed(0)
+    sharp = small(d_y=4, d_z=3)
+    with torch.no_grad():  # a sharp base transition (σ ≈ 3e-4) beside a vague measurement
+        sharp.transition.net[-1].bias[3:].fill_(-8.0)
+        sharp.z_encoder.net[-1].bias[3:].fill_(2.0)
+    floored = small(d_y=4, d_z=3, filter_scale_floor=0.5)
+    floored.load_state_dict(sharp.state_dict())
+    x, u = torch.randn(4, 6, 2), torch.rand(4, 6, 1)
+    out, wide = (m.filter(x, u, sample_latents=False) for m in (sharp, floored))
+    meas_loc, meas_scale = floored.z_encoder(wide.y)
+    for t in range(1, 6):  # the fusion and KL_z's prior: sqrt(σ² + σ_f²) about the same mean
+        p_loc, p_scale = floored.transition(wide.z[:, t - 1], u[:, t - 1])
+        torch.testing.assert_close(wide.prior_loc[:, t], p_loc)
+        torch.testing.assert_close(wide.prior_scale[:, t], (p_scale ** 2 + 0.25).sqrt())
+        loc, scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc,
+                                          (p_scale ** 2 + 0.25).sqrt())
+        torch.testing.assert_close(wide.z_loc[:, t], loc)
+        torch.testing.assert_close(floored.fuse(wide.y[:, t], wide.z[:, t - 1], u[:, t - 1]).loc,
+                                   loc)
+    share = lambda o: (o.prior_scale ** 2 / (o.prior_scale ** 2 + meas_scale ** 2))[:, 1:]
+    assert share(out).max() < 1e-4 and share(wide).min() > 0.005  # the measurement counts again
+    z0 = torch.randn(4, 3)  # imagination keeps the transition's own scale
+    step, own = floored.transition_step(z0, u[:, 0]), sharp.transition_step(z0, u[:, 0])
+    torch.testing.assert_close(step.scale, own.scale)
+    with pytest.raises(ValueError, match="filter_scale_floor"):
+        small(filter_scale_floor=-0.1)
+
+
 def test_the_action_gain_scales_what_the_transition_reads_and_learns_a_weaker_motor():
     plain = small(d_z=3)
     assert plain.log_action_gain is None and plain.action_gain() is None

@@ -110,6 +110,10 @@ class WorldModelTrainingConfig:
     """with --initial-phase-measurement, that reconstruction draws z from q_meas(z | y) even
     under --initial-phase-means, so that q_meas learns how sharply the observations fix each
     dimension of z, and the fusion weighs it by that beside a sharp transition (docs/method.md)"""
+    filter_scale_floor: float = 0.0
+    """σ_f added in quadrature to the transition's scale where the filter fuses it with the
+    measurement (and in KL_z's prior), not in imagination: beside a sharp, frozen base transition
+    a new measurement keeps a share of the fusion (docs/method.md)"""
     initial_phase_kl_z: bool = False
     """during REWO's initial phase, also minimise KL_z (the posterior held to the transition's
     prediction, KL_y still off): beside a base's transition it pins z to the base's coordinates,
@@ -176,7 +180,7 @@ class WorldModelTrainingConfig:
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
          ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate", "lambda_rec_step",
           "initial_phase_means", "initial_phase_measurement", "measurement_draws",
-          "initial_phase_kl_z", "noise_ramp_updates")),
+          "initial_phase_kl_z", "noise_ramp_updates", "filter_scale_floor")),
         ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
          "that holds ψ near it (§3.2.1)",
          ("psi_lr_scale", "new_lr_scale", "freeze", "init_task_parts", "action_gain",
@@ -190,7 +194,7 @@ class WorldModelTrainingConfig:
                                                 "action_gain", "action_gain_fixed",
                                                 "init_task_parts", "initial_phase_kl_z",
                                                 "lambda_rec_step", "noise_ramp_updates",
-                                                "measurement_draws")
+                                                "measurement_draws", "filter_scale_floor")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {"initial_phase_measurement_every": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the
@@ -201,7 +205,7 @@ class WorldModelTrainingConfig:
         in [0, 1] (``unit``) or (0, 1] (``open_unit``); every other integer is at least 1 and
         every float finite (:func:`~mbac_dssm.cli.check_fields`)."""
         return dict(non_negative=("seed", "grad_clip", "gamma_bu", "nu_bu", "nu_rec",
-                                  "noise_ramp_updates",
+                                  "noise_ramp_updates", "filter_scale_floor",
                                   "lambda_bu_init", "zeta_bu"),
                     positive=("obs_scale", "lr_model", "tau1", "tau2", "lambda_rec_init",
                               "lambda_rec_step", "psi_lr_scale", "new_lr_scale"),
@@ -251,7 +255,8 @@ class WorldModelTrainingConfig:
             mlp_precision=self.mlp_precision,
             z_hidden=self.z_hidden, y_dec_hidden=self.y_dec_hidden,
             transition_hidden=self.transition_hidden, init_hidden=self.init_hidden,
-            obs_scale=self.obs_scale, action_gain=self.action_gain)
+            obs_scale=self.obs_scale, action_gain=self.action_gain,
+            filter_scale_floor=self.filter_scale_floor)
 
 
 class MissingFisherError(ConfigError):

@@ -79,6 +79,11 @@ class WorldModelConfig:
     (initialised to 1), a task-specific parameter outside ψ: a heavier body answers the same
     torque with less acceleration, so a frozen base transition keeps the base's dynamics (and
     latent coordinates) while ``g`` learns how strongly this body responds to the motor"""
+    filter_scale_floor: float = 0.0
+    """σ_f added in quadrature to the transition's scale where the filter takes it as z's prior
+    (the fusion and KL_z's prior: ``sqrt(σ_trans² + σ_f²)``), not in imagination: process-noise
+    inflation, so that a sharp base transition beside a new, vaguer measurement does not leave
+    the filter open loop (docs/method.md)"""
 
     @property
     def pixels(self) -> bool:
@@ -217,6 +222,8 @@ class MultiLevelDVBF(nn.Module):
         c = self.config = config
         if c.k_init < 1:
             raise ValueError(f"k_init must be >= 1, got {c.k_init}")
+        if not c.filter_scale_floor >= 0:
+            raise ValueError(f"filter_scale_floor must be >= 0, got {c.filter_scale_floor}")
         if c.pixels:
             self.y_encoder = ConvEncoder(c.obs_shape[-1], c.d_y, c.conv_channels, c.min_scale,
                                          precision=c.conv_precision)
@@ -311,7 +318,7 @@ class MultiLevelDVBF(nn.Module):
         locs, scales, zs = [z_loc], [z_scale], [z]
         prior_locs, prior_scales = [torch.zeros_like(z_loc)], [torch.ones_like(z_scale)]
         for t in range(1, y.shape[1]):
-            p_loc, p_scale = self.latent_transition(z, action[:, t - 1])
+            p_loc, p_scale = self.filter_prior(z, action[:, t - 1])
             z_loc, z_scale = product_of_gaussians(meas_loc[:, t], meas_scale[:, t], p_loc, p_scale)
             z = sample(z_loc, z_scale, noise) if noise else z_loc
             locs.append(z_loc), scales.append(z_scale), zs.append(z)
@@ -323,7 +330,7 @@ class MultiLevelDVBF(nn.Module):
     def fuse(self, y: torch.Tensor, z_prev: torch.Tensor, action_prev: torch.Tensor
              ) -> Gaussian:
         """One fusion step ``q(z_t) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``."""
-        p_loc, p_scale = self.latent_transition(z_prev, action_prev)
+        p_loc, p_scale = self.filter_prior(z_prev, action_prev)
         m_loc, m_scale = self.z_encoder(y)
         return Gaussian(*product_of_gaussians(m_loc, m_scale, p_loc, p_scale))
 
@@ -337,6 +344,14 @@ class MultiLevelDVBF(nn.Module):
         """``(loc, scale)`` of ``q_trans(z' | z, u)``, the action scaled by the gain if any."""
         gain = self.action_gain()
         return self.transition(z, action if gain is None else action * gain)
+
+    def filter_prior(self, z: torch.Tensor, action: torch.Tensor
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(loc, scale)`` of z's prior where the filter fuses it with the measurement: the
+        transition's, its scale widened by :attr:`WorldModelConfig.filter_scale_floor`."""
+        loc, scale = self.latent_transition(z, action)
+        floor = self.config.filter_scale_floor
+        return (loc, scale) if floor == 0 else (loc, torch.sqrt(scale.square() + floor ** 2))
 
     def decode(self, z: torch.Tensor, *, sample_y: bool = False) -> torch.Tensor:
         """The mean of ``p(x | y)`` with ``y`` the mean of (or a draw from) ``p(y | z)``."""
