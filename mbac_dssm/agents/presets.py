@@ -127,6 +127,8 @@ MBAC_PRESETS[("pendulum-pixels-heavy", "cpu")] = MBAC_PRESETS[("pendulum-pixels"
 # action repeat of 8 (the pendulum state agent's updates per env step), and imagined latents held
 # within half a span of the starts' box (that transition can diverge off its data at the end of
 # the warm-up: 10¹² within 30 steps, a non-finite critic gradient at the first actor-critic step).
+# The state preset makes two updates per collected decision (collect_every 200): faster to the
+# catch and higher at 100k env steps on three seeds (docs/results.md, "The cart-pole").
 # The pixel preset shares d_z and the transition's widths, so that a cart-pole state base's ψ fits.
 _CARTPOLE_LOOP = dict(action_repeat=8, init_steps=1250)
 _CARTPOLE_AGENT = dict(d_z=8, transition_hidden=(256, 256), lr_actor=1e-3, horizon=30,
@@ -134,7 +136,8 @@ _CARTPOLE_AGENT = dict(d_z=8, transition_hidden=(256, 256), lr_actor=1e-3, horiz
 MBAC_PRESETS[("cartpole-state", "full")] = dict(MBAC_PRESETS[("pendulum-state", "full")],
                                                 action_repeat=8)
 MBAC_PRESETS[("cartpole-state", "cpu")] = dict(MBAC_PRESETS[("pendulum-state", "cpu")],
-                                               **_CARTPOLE_LOOP, **_CARTPOLE_AGENT,
+                                               **_CARTPOLE_LOOP,
+                                               **dict(_CARTPOLE_AGENT, collect_every=200),
                                                zeta_rec=-4.62,
                                                vector_hidden=_CPU_WM_WIDTHS["vector_hidden"])
 MBAC_PRESETS[("cartpole-pixels", "full")] = dict(_MBAC_FULL, action_repeat=8)
