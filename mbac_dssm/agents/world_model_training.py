@@ -176,11 +176,11 @@ class WorldModelTrainingConfig:
          "(Appendix A.1, Tables B.1-B.3)",
          ("d_y", "d_z", "k_init", "conv_channels", "vector_hidden", "z_hidden", "y_dec_hidden",
           "transition_hidden", "init_hidden", "obs_scale", "batch_size", "seq_len", "lr_model",
-          "grad_clip", "conv_precision", "mlp_precision")),
+          "grad_clip", "conv_precision", "mlp_precision", "filter_scale_floor")),
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
          ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate", "lambda_rec_step",
           "initial_phase_means", "initial_phase_measurement", "measurement_draws",
-          "initial_phase_kl_z", "noise_ramp_updates", "filter_scale_floor")),
+          "initial_phase_kl_z", "noise_ramp_updates")),
         ("transfer and curriculum", "what pt / bu take from the base, and the Bayesian update "
          "that holds ψ near it (§3.2.1)",
          ("psi_lr_scale", "new_lr_scale", "freeze", "init_task_parts", "action_gain",
