@@ -48,7 +48,7 @@ def main(argv: list[str] | None = None) -> None:
         with torch.no_grad():
             y_loc, _ = wm.encode(x)
             m_loc, m_scale = wm.z_encoder(y_loc)
-            _, t_scale = wm.latent_transition(torch.randn(*x.shape[:2], wm.config.d_z), u)
+            _, t_scale = wm.filter_prior(torch.randn(*x.shape[:2], wm.config.d_z), u)
         weight = t_scale.pow(2) / (m_scale.pow(2) + t_scale.pow(2))
         print(f"{name:14s} q_meas std {m_scale.mean():.3f}   q_trans std {t_scale.mean():.3f}   "
               f"measurement weight in the fusion {weight.mean():.3f}")

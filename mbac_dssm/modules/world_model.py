@@ -329,7 +329,8 @@ class MultiLevelDVBF(nn.Module):
 
     def fuse(self, y: torch.Tensor, z_prev: torch.Tensor, action_prev: torch.Tensor
              ) -> Gaussian:
-        """One fusion step ``q(z_t) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``."""
+        """One fusion step ``q(z_t) ∝ q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``, the
+        transition as :meth:`filter_prior` gives it."""
         p_loc, p_scale = self.filter_prior(z_prev, action_prev)
         m_loc, m_scale = self.z_encoder(y)
         return Gaussian(*product_of_gaussians(m_loc, m_scale, p_loc, p_scale))
