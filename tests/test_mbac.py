@@ -743,7 +743,8 @@ def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
             "10000 --eval-episodes 1 --final-episodes 1 --batch-size 4 --seq-len 8 --d-y 4 "
             "--d-z 3 --conv-channels 8 8 8 --fisher-batches 1")
     cfg = curriculum.Config(out=str(tmp_path / "cp"), system="cartpole", state_env_steps=240,
-                            pixel_env_steps=240, stage_args=tiny, progress=False, preset="cpu")
+                            pixel_env_steps=240, stage_args=tiny, progress=False, preset="cpu",
+                            pixel_base_frame_updates=20)
     machine = torch.get_num_threads()
     summary = curriculum.main(cfg)
     assert summary["state"]["threads"] == max(1, machine - 1)  # its preset overlaps
@@ -754,6 +755,9 @@ def test_curriculum_runs_the_cartpole_system_through_the_same_stages(tmp_path):
     assert state["action_repeat"] == pixels["action_repeat"] == 8  # the cart-pole presets'
     assert summary["system"] == "cartpole" and summary["minutes_cap_bound"] is False
     assert summary["state"]["stopped_by"] == "env_steps" == summary["pixels"]["stopped_by"]
+    fitted = load_checkpoint(tmp_path / "cp" / "pixels" / "checkpoint.pt")["counters"]
+    assert pixels["base_frame_updates"] == 20 and pixels["warmup_restarts"] == 0
+    assert fitted["base_frames"]["frames"] == summary["state"]["env_steps"] // 8  # its replay
     alignment = summary["latent_alignment"]  # the pixel z against the cart-pole state z
     assert alignment["linear_r2"] <= 1.0 and 0.0 <= alignment["angle_err"] <= 180.0
 
@@ -800,6 +804,26 @@ def test_curriculum_pixel_warmup_is_its_own_unless_stage_or_pixel_args_name_it()
     assert pixel_warmup(["--stage-args", "--warmup-updates 7"]) == 7
     assert pixel_warmup(["--stage-args", "--warmup-updates 7",
                          "--pixel-args", "--warmup-updates 9"]) == 9
+
+
+def test_curriculum_fits_the_cartpoles_frames_to_its_base_and_not_the_pendulums():
+    """The cart-pole's pixel stage starts from frames rendered from its base's replay (1,000
+    fit updates, no warm-up restarts, a tenth of the task parts' rate in the initial phase);
+    the pendulum's keeps its restarts and rates, and the flag sets either."""
+    from mbac_dssm.recipes import curriculum_mbac as curriculum
+
+    def values(argv):
+        cfg = curriculum.parse_config(curriculum.Config, argv)
+        return curriculum.pixel_stage_values(cfg, "base.pt", "run", {}, {})
+
+    cartpole, pendulum = values(["--system", "cartpole"]), values([])
+    assert (cartpole["base_frame_updates"], cartpole["warmup_restarts"],
+            cartpole["new_lr_scale"]) == (1000, 0, 0.1)
+    assert "base_frame_updates" not in pendulum and "new_lr_scale" not in pendulum
+    assert pendulum["warmup_restarts"] == 2
+    assert "base_frame_updates" not in values(["--system", "cartpole",
+                                               "--pixel-base-frame-updates", "0"])
+    assert values(["--pixel-base-frame-updates", "30"])["base_frame_updates"] == 30
 
 
 @pytest.mark.parametrize("flag, value", [("--stage-args", "--seed 3"),

@@ -31,9 +31,11 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.envs import DeviceCastTransform, ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import ExplorationType
+from tqdm.auto import tqdm
 
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
 from mbac_dssm.agents.actor_critic_worker import ActorCriticWorker, imagination_parameters
+from mbac_dssm.agents.base_frames import fit_to_base_frames
 from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_rng_state,
                                          load_checkpoint, numpy_rng_state, require_keys,
                                          save_checkpoint, set_global_rng_state,
@@ -220,13 +222,18 @@ class MBACConfig(WorldModelTrainingConfig):
     """updates between logged training rows"""
     fisher_batches: int = 4
     """replayed batches for the final Fisher of ψ (what a later transfer from this run uses)"""
+    base_frame_updates: int = 0
+    """pt / bu on pixels from a state MBAC base (--init-from): before the warm-up, this many
+    updates fit the frame encoder and decoder to the base's y on frames rendered from the
+    base's replayed states, and the y-decoder is the base's (:mod:`mbac_dssm.agents.base_frames`;
+    the simulator draws them, no pixel env step is taken); 0: fresh parts (the thesis)"""
 
     FLAG_GROUPS: ClassVar[Groups] = merge_groups(WorldModelTrainingConfig.FLAG_GROUPS, (
         ("run and budget", "", ("out", "env_steps", "stop_return", "minutes",
                                 "overlap_actor_critic")),
         ("transfer and curriculum", "", ("agent_from", "agent_from_reward", "reward_from",
                                          "freeze_agent", "agent_waits_for_model",
-                                         "fisher_batches")),
+                                         "base_frame_updates", "fisher_batches")),
         ("agent", "reward model r(z, u), actor π(u | z), critic V(z), and how they learn "
          "(§2.4.4, Table B.3)",
          ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance", "reward_bound",
@@ -255,7 +262,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "stop_return", "overlap_actor_critic",
                                                "freeze_agent", "agent_waits_for_model",
                                                "warmup_restarts", "imagine_support",
-                                               "reward_shapes_latent")
+                                               "reward_shapes_latent", "base_frame_updates")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -274,7 +281,7 @@ class MBACConfig(WorldModelTrainingConfig):
         return dict(non_negative=(*r["non_negative"], "minutes", "stop_return", "ac_grad_clip",
                                   "entropy_coef", "expl_noise", "warmup_updates",
                                   "warmup_restarts", "imagine_support",
-                                  "imagine_starts", "actor_loc_bound"),
+                                  "imagine_starts", "actor_loc_bound", "base_frame_updates"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
@@ -322,6 +329,15 @@ class MBACConfig(WorldModelTrainingConfig):
                               "a warm-up without --initial-phase-kl-z does not minimise it (every "
                               "start would be drawn anew): give --initial-phase-kl-z, or "
                               "--warmup-restarts 0")
+        if self.base_frame_updates and not (get_task(self.env).pixels and self.init_from):
+            raise ConfigError("--base-frame-updates renders a state base's replayed states for a "
+                              "pixel task: give a pixel --env and --init-from the state base's "
+                              "MBAC checkpoint")
+        if self.base_frame_updates and (self.init_task_parts or self.warmup_restarts):
+            raise ConfigError("--base-frame-updates fits the task's own parts to the base's y; "
+                              "--init-task-parts would load them from the base, "
+                              "--warmup-restarts draw them anew: give --warmup-restarts 0 and "
+                              "not --init-task-parts")
         if self.agent_waits_for_model and (self.freeze_agent or not self.agent_from):
             raise ConfigError("--agent-waits-for-model holds a loaded agent until the world model "
                               "settles: give --agent-from, and not --freeze-agent (which holds "
@@ -566,6 +582,23 @@ class MBACAgent:
         return self.counters["decisions"] * self.cfg.action_repeat
 
     # -- Algorithm 1 ---------------------------------------------------------------------------
+    def fit_base_frames(self) -> dict | None:
+        """With ``base_frame_updates``: the frame encoder and decoder fitted to the base's y on
+        frames rendered from its replay (:func:`~mbac_dssm.agents.base_frames.
+        fit_to_base_frames`, batches of ``batch_size × seq_len`` frames, as many as an update's
+        windows hold), once per run (its summary kept in the counters); None without."""
+        cfg = self.cfg
+        if not cfg.base_frame_updates or "base_frames" in self.counters:
+            return self.counters.get("base_frames")
+        with torch.random.fork_rng(), tqdm(desc="frames of the base's replay: render, fit",
+                                           unit="step", disable=not cfg.progress) as bar:
+            self.counters["base_frames"] = summary = fit_to_base_frames(
+                self.world_model, cfg.env, cfg.init_from, updates=cfg.base_frame_updates,
+                batch_size=cfg.batch_size * cfg.seq_len, lr=cfg.lr_model, seed=cfg.seed,
+                progress=bar.update)
+            bar.set_postfix(rec=f"{summary['rec']:.1f}", kl_y=f"{summary['kl_y']:.2f}")
+        return summary
+
     def warm_up(self, on_update=None, on_restart=None) -> None:
         """The world model's warm-up: ``warmup_updates`` updates without the actor-critic
         (``on_update(logs)`` after each), and with ``warmup_restarts`` the fresh starts of the
@@ -575,6 +608,7 @@ class MBACAgent:
         beside the checkpoint, so that a killed run resumes into the same choice) but for the
         task parts' draw; the least surprising start's state is kept."""
         cfg = self.cfg
+        self.fit_base_frames()
         restarts = cfg.warmup_restarts if self.base_kl_z is not None else 0
         starts = self.counters.setdefault("warmup_kl_z", [])
         if self.counters.get("warmup_chosen"):  # a resumed run past its choice

@@ -56,6 +56,7 @@ def warmup_rows(cfg: MBACConfig, updates: int, every: int, *, eval_every: int = 
     agent = MBACAgent(cfg)
     try:
         agent.collect_warmup()
+        agent.fit_base_frames()
         while agent.updates < updates:
             logs = agent.update(train_agent=False)
             n = agent.updates

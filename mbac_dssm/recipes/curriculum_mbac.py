@@ -53,6 +53,8 @@ from mbac_dssm.recipes.command import RUN_ERRORS
 
 PIXEL_ENV_STEPS = {"pendulum": 22_000, "cartpole": 100_000}
 """each system's default pixel budget (--pixel-env-steps)"""
+PIXEL_BASE_FRAME_UPDATES = {"pendulum": 0, "cartpole": 1000}
+"""each system's default --pixel-base-frame-updates"""
 
 
 @dataclasses.dataclass
@@ -104,6 +106,14 @@ class Config:
     KL_z above the state base's (--warmup-restarts of the MBAC recipe): the pixel latent then
     took the mirror image of the base's coordinates, where the carried-over agent pushes the
     wrong way (docs/results.md, "The mirror-image latent"); 0: none"""
+    pixel_base_frame_updates: int | None = None
+    """updates that fit the pixel stage's frame encoder and decoder to the state base's y on
+    frames rendered from the base's replayed states, before its warm-up (--base-frame-updates
+    of the MBAC recipe; default: the system's, ``PIXEL_BASE_FRAME_UPDATES``): the cart-pole's
+    pole, a few pixels wide, never entered the pixel latent in the base's coordinates from the
+    frames alone (docs/results.md, "The pixel cart-pole from its base's own frames"). With them
+    the stage makes no warm-up restarts and its task parts learn at a tenth of the rate in
+    REWO's initial phase (--new-lr-scale 0.1), which keeps the fitted y-level; 0: none"""
     freeze: tuple[str, ...] = ("transition",)
     """parts of ψ the pixel stage keeps at the base's (--freeze of the MBAC recipe; none: the
     thesis' bu, every part of ψ trained under the constraint)"""
@@ -154,7 +164,7 @@ class Config:
         ("pixel stage", "stage 2: MBAC on the system's pixels, from the state base",
          ("method", "agent_from_base", "pixel_env_steps", "pixel_stop_return",
           "pixel_eval_every", "pixel_minutes", "pixel_warmup_updates", "pixel_warmup_restarts",
-          "freeze",
+          "pixel_base_frame_updates", "freeze",
           "initial_phase_means", "initial_phase_measurement", "initial_phase_kl_z",
           "noise_ramp_updates", "lambda_rec_step", "pixel_imagine_reward_share",
           "pixel_check_episodes")),
@@ -194,6 +204,9 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
     """The pixel stage's MBAC values: the curriculum's own, then ``common`` (the stages' shared
     values and --stage-args), then --pixel-args (``pixel_only``), each overriding the one
     before; ``base`` is the state stage's checkpoint, ``name`` the run's logging name."""
+    frames = (PIXEL_BASE_FRAME_UPDATES[cfg.system] if cfg.pixel_base_frame_updates is None
+              else cfg.pixel_base_frame_updates)
+    fitted = dict(base_frame_updates=frames, new_lr_scale=0.1) if frames else {}
     return dict(env=f"{cfg.system}-pixels", method=cfg.method, init_from=base,
                 agent_from=base if cfg.agent_from_base else None,
                 agent_from_reward=cfg.agent_from_base,
@@ -209,8 +222,8 @@ def pixel_stage_values(cfg: Config, base: str, name: str, common: dict, pixel_on
                    "imagine_reward_share": cfg.pixel_imagine_reward_share,
                    "final_episodes": cfg.pixel_check_episodes,
                    "warmup_updates": cfg.pixel_warmup_updates,
-                   "warmup_restarts": cfg.pixel_warmup_restarts,
-                   **common,
+                   "warmup_restarts": 0 if frames else cfg.pixel_warmup_restarts,
+                   **fitted, **common,
                    "eval_every": cfg.pixel_eval_every, **pixel_only})
 
 
@@ -255,7 +268,7 @@ def cli(argv=None) -> dict:
         check_fields(cfg, non_negative=("seed", "state_stop_return", "state_minutes",
                                         "pixel_stop_return", "pixel_minutes",
                                         "pixel_warmup_updates", "pixel_warmup_restarts",
-                                        "noise_ramp_updates"),
+                                        "pixel_base_frame_updates", "noise_ramp_updates"),
                      positive=("lambda_rec_step",), unit=("pixel_imagine_reward_share",))
         pixel = pixel_stage_values(cfg, "", "", stage_flags(cfg.stage_args, "--stage-args"),
                                    stage_flags(cfg.pixel_args, "--pixel-args", PIXEL_OWN_FIELDS))
