@@ -25,10 +25,11 @@ import numpy as np
 import torch
 
 from mbac_dssm.agents.checkpoint import load_checkpoint
+from mbac_dssm.agents.transfer import world_model_from
 from mbac_dssm.data.memmap import DataError, read_memmap_tree
 from mbac_dssm.envs import get_task, make_env
 from mbac_dssm.modules.distributions import gaussian_nll, kl_diag_gaussians, sample
-from mbac_dssm.modules.world_model import MultiLevelDVBF, WorldModelConfig
+from mbac_dssm.modules.world_model import MultiLevelDVBF
 
 
 def base_replay_states(init_from: str | Path, limit: int | None = None, seed: int = 0
@@ -134,10 +135,8 @@ def fit_to_base_frames(world_model: MultiLevelDVBF, env_name: str, init_from: st
     base_task = get_task(ckpt["config"]["env"])
     if base_task.domain != get_task(env_name).domain:
         raise DataError(f"the base ran {base_task.name}, another system than {env_name}")
-    base_model = MultiLevelDVBF(WorldModelConfig.from_dict(ckpt["world_model_config"]))
-    base_model.load_state_dict(ckpt["world_model"])
     rendered = render_positions(env_name, positions, progress)
-    summary = fit_frames_to_base(world_model, base_model.eval(), rendered, observations,
+    summary = fit_frames_to_base(world_model, world_model_from(ckpt), rendered, observations,
                                  updates=updates, batch_size=batch_size, lr=lr, seed=seed,
                                  on_update=(lambda _: progress()) if progress else None)
     return {**summary, "frames": len(rendered)}

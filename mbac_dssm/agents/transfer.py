@@ -90,9 +90,14 @@ def world_model_of(checkpoint: str | Path) -> tuple[MultiLevelDVBF, dict[str, An
     """The world model a checkpoint (MBAC or sequence model) holds, in eval mode, and the
     checkpoint."""
     ckpt = load_checkpoint(checkpoint)
+    return world_model_from(ckpt), ckpt
+
+
+def world_model_from(ckpt: Mapping[str, Any]) -> MultiLevelDVBF:
+    """The world model a loaded checkpoint holds, in eval mode."""
     model = MultiLevelDVBF(WorldModelConfig.from_dict(ckpt["world_model_config"]))
     model.load_state_dict(ckpt["world_model"])
-    return model.eval(), ckpt
+    return model.eval()
 
 
 def with_action_gain(world_model: MultiLevelDVBF, gain: torch.Tensor) -> MultiLevelDVBF:
