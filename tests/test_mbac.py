@@ -926,6 +926,65 @@ def test_an_evaluation_plays_its_episodes_at_once_as_each_env_would_alone(tmp_pa
     agent.close()
 
 
+def test_an_evaluation_measures_the_models_mse30_on_held_out_episodes_and_leaves_the_run_alone(
+        tmp_path):
+    """Every evaluation row holds the world model's open-loop MSE-30 on the run's held-out
+    episodes (random actions from the task's sequence-model start, drawn from the seed): the value
+    ``open_loop_mse`` gives on those episodes made independently, the same episodes at every
+    evaluation (the naive predictor's error repeats) while the model's moves with an update; and
+    a run that measures it plays and learns exactly as one that does not."""
+    from mbac_dssm.agents.mbac import MODEL_EPISODES_SEED, MBACAgent, MBACConfig
+    from mbac_dssm.agents.presets import mbac_defaults, with_preset
+    from mbac_dssm.agents.transfer import alignment_episodes
+    from mbac_dssm.evaluation.metrics import open_loop_mse
+
+    def run(name, episodes):
+        torch.manual_seed(0)
+        cfg = with_preset(MBACConfig, mbac_defaults, env="pendulum-state", preset="cpu",
+                          out=str(tmp_path / name), traj_len=20, seq_len=8, batch_size=4,
+                          init_steps=40, eval_episodes=1, model_eval_episodes=episodes,
+                          device="cpu", progress=False)
+        agent = MBACAgent(cfg)
+        agent.collect_warmup()
+        rows = [agent.evaluate()]
+        agent.update(train_agent=True)
+        rows.append(agent.evaluate())
+        expected = None
+        if episodes:  # 33 decisions: the k_init context and the 30 predicted (traj_len is 20)
+            held_out = alignment_episodes("pendulum-state", cfg.action_repeat, episodes=episodes,
+                                          steps=33, seed=cfg.seed + MODEL_EPISODES_SEED,
+                                          reset_mode="random")
+            expected = open_loop_mse(agent.world_model, held_out, agent.obs_key)
+        agent.update(train_agent=True)
+        agent.close()
+        return rows, expected, [p.detach().clone() for p in (*agent.world_model.parameters(),
+                                                              *agent.agent.parameters())]
+
+    plain, _, plain_weights = run("plain", 0)
+    measured, expected, weights = run("measured", 2)
+    assert "model_mse30" not in plain[0]
+    assert measured[1]["model_mse30"] == pytest.approx(expected["mse30"], rel=1e-6)
+    assert measured[1]["model_mse30_naive"] == pytest.approx(expected["mse30_naive"], rel=1e-6)
+    assert measured[0]["model_mse30_naive"] == measured[1]["model_mse30_naive"] > 0
+    assert measured[0]["model_mse30"] != measured[1]["model_mse30"]
+    for a, b in zip(plain, measured):
+        assert a["return_standard"] == b["return_standard"]
+    for p, q in zip(plain_weights, weights):
+        assert torch.equal(p, q)
+
+
+def test_compare_plots_the_model_mse30_of_the_methods_whose_runs_all_measured_it():
+    from mbac_dssm.recipes.compare_mbac import model_mse_curves
+
+    def run(rows):
+        return {"evals": [{"env_steps": s, "return_standard": 0.0, **extra} for s, extra in rows]}
+
+    results = {"new": [run([(10, {"model_mse30": 4.0}), (20, {"model_mse30": 2.0})]),
+                       run([(20, {"model_mse30": 3.0}), (30, {"model_mse30": 1.0})])],
+               "old": [run([(10, {}), (20, {})])]}
+    assert model_mse_curves(results) == {"new": ([20], [[2.0], [3.0]])}
+
+
 def test_stop_return_ends_the_run_only_on_an_evaluation_of_final_episodes_that_reaches_it(
         tmp_path):
     """A periodic evaluation above --stop-return is not enough: the run stops only where the

@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
 from mbac_dssm.agents.actor_critic_worker import ActorCriticWorker, imagination_parameters
 from mbac_dssm.agents.base_frames import fit_to_base_frames
+from mbac_dssm.agents.transfer import alignment_episodes
 from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_rng_state,
                                          load_checkpoint, numpy_rng_state, require_keys,
                                          save_checkpoint, set_global_rng_state,
@@ -53,11 +54,16 @@ from mbac_dssm.data import (DataError, dump_replay, episode_to_steps, load_repla
 from mbac_dssm.envs import (WORKER_SEED_STRIDE, get_task, make_env, make_parallel_env,
                             standard_episode_steps)
 from mbac_dssm.envs.policies import UniformRandomPolicy
+from mbac_dssm.evaluation.metrics import open_loop_mse
 from mbac_dssm.evaluation.rollouts import evaluate_policy
 from mbac_dssm.modules.agent import LatentAgent
 from mbac_dssm.modules.networks import set_mlp_precision
 from mbac_dssm.objectives.actor_critic import ImaginedActorCriticLoss
 from mbac_dssm.objectives.reward import RewardModelLoss
+
+MODEL_EPISODES_SEED = 2000
+"""offset of the run's seed that draws :meth:`MBACAgent.model_mse`'s held-out episodes (the
+collection, warm-up and evaluation envs take 0, 500 and 1000)"""
 
 
 @dataclasses.dataclass
@@ -216,6 +222,10 @@ class MBACConfig(WorldModelTrainingConfig):
     final_episodes: int = 10
     """episodes of the final evaluation, for the agent and for the random policy (DMC's
     swing-up starts at a uniformly random angle, so a few episodes are noisy)"""
+    model_eval_episodes: int = 8
+    """held-out random-action episodes (the task's sequence-model reset, the same for a seed) on
+    which every evaluation also measures the world model's open-loop MSE-30 and the naive
+    predictor's (the thesis' Figure 5.8; ``eval/model_mse30``); 0: none"""
     checkpoint_every: int = 1000
     """updates between checkpoints"""
     log_every: int = 50
@@ -249,7 +259,7 @@ class MBACConfig(WorldModelTrainingConfig):
          ("action_repeat", "traj_len", "collect_every", "collect_workers", "warmup_updates",
           "warmup_restarts", "buffer_size")),
         ("evaluation", "how the agent is measured (deterministic policy, DMC's start)",
-         ("eval_every", "eval_episodes", "final_episodes")),
+         ("eval_every", "eval_episodes", "final_episodes", "model_eval_episodes")),
         (*LOGGING_FLAGS[:2], (*LOGGING_FLAGS[2], "log_every", "checkpoint_every")),
     ))
     """the flags' sections in ``--help`` and ``--print-config``"""
@@ -262,7 +272,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "stop_return", "overlap_actor_critic",
                                                "freeze_agent", "agent_waits_for_model",
                                                "warmup_restarts", "imagine_support",
-                                               "reward_shapes_latent", "base_frame_updates")
+                                               "reward_shapes_latent", "base_frame_updates",
+                                               "model_eval_episodes")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -281,7 +292,8 @@ class MBACConfig(WorldModelTrainingConfig):
         return dict(non_negative=(*r["non_negative"], "minutes", "stop_return", "ac_grad_clip",
                                   "entropy_coef", "expl_noise", "warmup_updates",
                                   "warmup_restarts", "imagine_support",
-                                  "imagine_starts", "actor_loc_bound", "base_frame_updates"),
+                                  "imagine_starts", "actor_loc_bound", "base_frame_updates",
+                                  "model_eval_episodes"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
@@ -487,6 +499,7 @@ class MBACAgent:
                          "collected_at": 0, "agent_trains_from": -1}
         self.evals: list[dict] = []
         self.history: list[dict] = []
+        self._model_episodes: TensorDictBase | None = None  # model_mse's, made at its first call
         self.logger_state: dict | None = None
         """the recipe's logger as the checkpoint this run resumed from left it (None: a fresh
         run); the recipe saves it with :meth:`save`'s ``extra``"""
@@ -827,8 +840,27 @@ class MBACAgent:
         row = {"env_steps": self.env_steps, "updates": self.updates, "episodes": episodes,
                "return_train_len": short["mean"], "return_standard": standard["mean"],
                "return_standard_std": standard["std"], "wall_s": self.counters["wall_s"]}
+        if cfg.model_eval_episodes:
+            mse = self.model_mse()
+            row.update(model_mse30=mse["mse30"], model_mse30_naive=mse["mse30_naive"])
         self.evals.append(row)
         return row
+
+    def model_mse(self) -> dict:
+        """The world model's open-loop MSE-30 and the naive predictor's
+        (:func:`~mbac_dssm.evaluation.metrics.open_loop_mse`) on ``model_eval_episodes``
+        held-out random-action episodes from the task's sequence-model start
+        (``data_reset_mode``): the same episodes at every evaluation, made once from the run's
+        seed (a resumed run makes them again) without touching the run's RNG, so a run measures
+        the model on data no update has seen, as the thesis' Figure 5.8 does."""
+        cfg = self.cfg
+        if self._model_episodes is None:
+            steps = max(cfg.traj_len, self.world_model.config.k_init + 30)
+            self._model_episodes = alignment_episodes(
+                cfg.env, cfg.action_repeat, episodes=cfg.model_eval_episodes, steps=steps,
+                seed=cfg.seed + MODEL_EPISODES_SEED, reset_mode=get_task(cfg.env).data_reset_mode)
+        return open_loop_mse(self.world_model, self._model_episodes, self.obs_key,
+                             device=cfg.device)
 
     def evaluate_random(self, episodes: int) -> dict:
         """The uniform-random policy on the same evaluation env (the floor to beat)."""
@@ -1010,6 +1042,8 @@ def summary_of(agent: MBACAgent, final: dict, random: dict, stopped_by: str) -> 
         "eval_return": final["return_standard"], "eval_return_std": final["return_standard_std"],
         "eval_episodes": final["episodes"], "eval_return_train_len": final["return_train_len"],
         "random_return": random["mean"], "random_return_std": random["std"],
+        "model_mse30": final.get("model_mse30"),
+        "model_mse30_naive": final.get("model_mse30_naive"),
         "env_steps": agent.env_steps,
         "decisions": agent.counters["decisions"], "updates": agent.updates,
         "wall_s": round(agent.counters["wall_s"], 1), "threads": torch.get_num_threads(),

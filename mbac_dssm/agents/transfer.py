@@ -112,11 +112,13 @@ def with_action_gain(world_model: MultiLevelDVBF, gain: torch.Tensor) -> MultiLe
 
 
 def alignment_episodes(env_name: str, action_repeat: int | None, *, episodes: int = 8,
-                       steps: int = 100, seed: int = 1):
-    """``[episodes, steps]`` random-action episodes from random states in ``env_name`` (with
-    ``"physics_state"``), the same for the same seed: what the alignment is measured on."""
+                       steps: int = 100, seed: int = 1, reset_mode: str = "random"):
+    """``[episodes, steps]`` random-action episodes from ``reset_mode`` starts in ``env_name``
+    (with ``"physics_state"``), the same for the same seed, the caller's RNG untouched: what the
+    alignment is measured on (random states) and an MBAC run's world model
+    (:meth:`~mbac_dssm.agents.mbac.MBACAgent.model_mse`)."""
     env = make_env(env_name, action_repeat=action_repeat, max_steps=steps, seed=seed,
-                   reset_mode="random")
+                   reset_mode=reset_mode)
     try:
         with torch.random.fork_rng():
             torch.manual_seed(seed)

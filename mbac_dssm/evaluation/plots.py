@@ -58,17 +58,20 @@ def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Seq
                     out: str | Path, *, x_label: str, title: str = "",
                     log_panels: Sequence[str] = ()) -> Path:
     """Curves of several methods over seeds: per panel ``{method: (xs, ys)}`` with ``ys`` one
-    row per seed; the line is the mean over seeds, the band their min-max."""
+    row per seed; the line is the mean over seeds, the band their min-max. A method keeps its
+    colour in every panel, also where another panel leaves it out."""
     plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
+    colour = {m: f"C{i}" for i, m in enumerate(dict.fromkeys(
+        m for curves in panels.values() for m in curves))}
     fig, axes = plt.subplots(1, len(panels), figsize=(max(6.0, 4.4 * len(panels)), 3.8),
                              squeeze=False)
     for ax, (panel, curves) in zip(axes.flat, panels.items()):
-        for i, (method, (xs, ys)) in enumerate(curves.items()):
+        for method, (xs, ys) in curves.items():
             ys = np.asarray(ys, dtype=float)
-            ax.plot(xs, ys.mean(0), color=f"C{i}", label=f"{method} (n={len(ys)})")
-            ax.fill_between(xs, ys.min(0), ys.max(0), color=f"C{i}", alpha=0.2)
+            ax.plot(xs, ys.mean(0), color=colour[method], label=f"{method} (n={len(ys)})")
+            ax.fill_between(xs, ys.min(0), ys.max(0), color=colour[method], alpha=0.2)
         ax.set_title(panel, fontsize=10)
         ax.set_xlabel(x_label)
         ax.xaxis.set_major_locator(MaxNLocator(5))

@@ -136,15 +136,37 @@ def return_curves(results: dict[str, list[dict]]) -> dict[str, list[dict[int, fl
             for m, runs in results.items()}
 
 
+MODEL_PANEL = "world model MSE-30 (held-out episodes)"
+
+
+def model_mse_curves(results: dict[str, list[dict]]
+                     ) -> dict[str, tuple[list[int], list[list[float]]]]:
+    """Per method the env steps at which every run's evaluation measured its world model
+    (``model_mse30``, Figure 5.8) and each run's values there; a method whose runs share no
+    such step (runs from before the measurement) is left out."""
+    curves = {}
+    for method, runs in results.items():
+        by_step = [{row["env_steps"]: row["model_mse30"] for row in r["evals"]
+                    if "model_mse30" in row} for r in runs]
+        steps = sorted(set.intersection(*(set(d) for d in by_step))) if by_step else []
+        if steps:
+            curves[method] = (steps, [[d[x] for x in steps] for d in by_step])
+    return curves
+
+
 def plot(results: dict[str, list[dict]], summary: dict, out: Path, title: str) -> None:
     """Returns at the env steps every seed of a method was evaluated at: mean and min-max
-    (``returns.png``), IQM and its interval (``returns_iqm.png``)."""
+    (``returns.png``, beside the world model's MSE-30 where the runs measured it), IQM and its
+    interval (``returns_iqm.png``)."""
     intervals, curves = summary["intervals"], {}
     for method, by_step in return_curves(results).items():
         steps = intervals["curves"][method]["steps"]
         curves[method] = (steps, [[d[x] for x in steps] for d in by_step])
-    plot_seed_bands({"evaluation return (standard episode)": curves}, out / "returns.png",
-                    x_label="env steps", title=title)
+    panels = {"evaluation return (standard episode)": curves}
+    if model := model_mse_curves(results):
+        panels[MODEL_PANEL] = model
+    plot_seed_bands(panels, out / "returns.png", x_label="env steps", title=title,
+                    log_panels=(MODEL_PANEL,))
     plot_iqm_bands(intervals["curves"], out / "returns_iqm.png", x_label="env steps",
                    y_label="evaluation return (standard episode)", title=title,
                    confidence=intervals["bootstrap"]["confidence"])
