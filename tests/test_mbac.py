@@ -974,7 +974,7 @@ def test_an_evaluation_measures_the_models_mse30_on_held_out_episodes_and_leaves
 
 
 def test_compare_plots_the_model_mse30_of_the_methods_whose_runs_all_measured_it():
-    from mbac_dssm.recipes.compare_mbac import model_mse_curves
+    from mbac_dssm.recipes.compare_mbac import final_model_mse, model_mse_curves, mse_cell
 
     def run(rows):
         return {"evals": [{"env_steps": s, "return_standard": 0.0, **extra} for s, extra in rows]}
@@ -983,6 +983,8 @@ def test_compare_plots_the_model_mse30_of_the_methods_whose_runs_all_measured_it
                        run([(20, {"model_mse30": 3.0}), (30, {"model_mse30": 1.0})])],
                "old": [run([(10, {}), (20, {})])]}
     assert model_mse_curves(results) == {"new": ([20], [[2.0], [3.0]])}
+    assert mse_cell(final_model_mse([{"summary": {"model_mse30": 1.2345}}, {"summary": {}}])
+                    ) == "1.23, -"
 
 
 def test_stop_return_ends_the_run_only_on_an_evaluation_of_final_episodes_that_reaches_it(

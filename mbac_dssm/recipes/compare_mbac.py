@@ -118,6 +118,7 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
             "env_steps": [r["summary"]["env_steps"] for r in runs],
             "updates": [r["summary"]["updates"] for r in runs],
             "initial_phase_ended_at": [r["summary"]["initial_phase_ended_at"] for r in runs],
+            "model_mse30": final_model_mse(runs),
         }
         if method != "scratch" and scratch:
             row["beats_scratch"] = [r["summary"]["eval_return"] > scratch[r["seed"]]
@@ -137,6 +138,17 @@ def return_curves(results: dict[str, list[dict]]) -> dict[str, list[dict[int, fl
 
 
 MODEL_PANEL = "world model MSE-30 (held-out episodes)"
+
+
+def final_model_mse(runs: list[dict]) -> list[float | None]:
+    """Every run's final world-model MSE-30 (its summary's ``model_mse30``; None for a run from
+    before the measurement)."""
+    return [r["summary"].get("model_mse30") for r in runs]
+
+
+def mse_cell(values: list[float | None]) -> str:
+    """A table cell of MSE-30 values (``-`` for a run without one)."""
+    return ", ".join("-" if v is None else f"{v:.3g}" for v in values)
 
 
 def model_mse_curves(results: dict[str, list[dict]]
@@ -176,15 +188,17 @@ def markdown(summary: dict, cfg: Config) -> str:
     lines = [f"# {cfg.env}: MBAC with scratch / pt / bu world models (seeds {list(cfg.seeds)})",
              "", f"Base: `{cfg.base}`. Every run: `{cfg.run_args}`.", "",
              "| method | final return per seed | mean ± std over seeds | random policy | "
-             "env steps | updates | initial phase ended at | beats scratch (same seed) |",
-             "|---|---|---|---|---|---|---|---|"]
+             "env steps | updates | initial phase ended at | beats scratch (same seed) | "
+             "final model MSE-30 per seed |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for method, row in summary["methods"].items():
         per_seed = ", ".join(f"{r:.1f}" for r in row["eval_return"])
         wins = row.get("beats_scratch")
         lines.append(f"| {method} | {per_seed} | {row['eval_return_mean']:.1f} ± "
                      f"{row['eval_return_std_over_seeds']:.1f} | {row['random_return_mean']:.1f} | "
                      f"{row['env_steps']} | {row['updates']} | {row['initial_phase_ended_at']} | "
-                     f"{'-' if wins is None else f'{sum(wins)} of {len(wins)}'} |")
+                     f"{'-' if wins is None else f'{sum(wins)} of {len(wins)}'} | "
+                     f"{mse_cell(row['model_mse30'])} |")
     lines += ["", "Initial phase -1: it never ended. Returns: deterministic policy on the standard "
               "1000-env-step episode.", "", "## Interval estimates", "",
               *interval_markdown(summary["intervals"], score="return", step="env steps")]

@@ -31,7 +31,7 @@ from mbac_dssm.cli import ConfigError, error_boundary
 from mbac_dssm.evaluation.report import write_comparison
 from mbac_dssm.evaluation.stats import IntervalConfig, interval_markdown, interval_report
 from mbac_dssm.recipes.command import plain_command
-from mbac_dssm.recipes.compare_mbac import plot, return_curves
+from mbac_dssm.recipes.compare_mbac import final_model_mse, mse_cell, plot, return_curves
 
 
 @dataclasses.dataclass
@@ -102,6 +102,7 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
             "eval_return": finals[arm], "eval_return_mean": float(np.mean(finals[arm])),
             "env_steps": [r["summary"]["env_steps"] for r in runs],
             "updates": [r["summary"]["updates"] for r in runs],
+            "model_mse30": final_model_mse(runs),
             "reach_env_steps": intervals["reach"][arm]["per_run"],
             "reach_ratio_to_baseline": (median / base_median
                                         if median is not None and base_median else None),
@@ -121,7 +122,8 @@ def markdown(summary: dict) -> str:
              "the return or above")
     lines = ["# MBAC runs compared by arm", "",
              f"| arm | runs (seed) | final return per run | env steps, updates | env steps to "
-             f"reach {r:g} per run | median / {base}'s |", "|---|---|---|---|---|---|"]
+             f"reach {r:g} per run | median / {base}'s | final model MSE-30 per run |",
+             "|---|---|---|---|---|---|---|"]
     for arm, row in summary["arms"].items():
         runs = ", ".join(f"`{run}` ({seed})" for run, seed in zip(row["runs"], row["seeds"]))
         ratio, below = row["reach_ratio_to_baseline"], row["reach_ratio_below"]
@@ -130,7 +132,7 @@ def markdown(summary: dict) -> str:
             f"| {arm} | {runs} | {', '.join(f'{x:.1f}' for x in row['eval_return'])} | "
             f"{', '.join(f'{s} ({u})' for s, u in zip(row['env_steps'], row['updates']))} | "
             f"{', '.join('never' if s is None else str(s) for s in row['reach_env_steps'])} | "
-            f"{ratio} |")
+            f"{ratio} | {mse_cell(row['model_mse30'])} |")
     lines += ["", "Returns: the deterministic policy on the standard 1000-env-step episode; "
               f"reach: {first} (never: not within the run; "
               f"where no {base} run reached it the ratio is a bound: the median over the "
