@@ -36,7 +36,6 @@ from tqdm.auto import tqdm
 from mbac_dssm.agents.actor_critic_training import ActorCriticTrainer
 from mbac_dssm.agents.actor_critic_worker import ActorCriticWorker, imagination_parameters
 from mbac_dssm.agents.base_frames import fit_to_base_frames
-from mbac_dssm.agents.transfer import alignment_episodes
 from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_rng_state,
                                          load_checkpoint, numpy_rng_state, require_keys,
                                          save_checkpoint, set_global_rng_state,
@@ -44,6 +43,7 @@ from mbac_dssm.agents.checkpoint import (CheckpointError, check_finite, global_r
 from mbac_dssm.agents.imagined_env import LatentImaginationEnv
 from mbac_dssm.agents.online_filter import acting_env, acting_policy
 from mbac_dssm.agents.presets import resolve_machine
+from mbac_dssm.agents.transfer import alignment_episodes
 from mbac_dssm.agents.world_model_training import (LOGGING_FLAGS, NonFiniteLossError,
                                                    WorldModelTrainingConfig,
                                                    build_world_model_training,
