@@ -500,6 +500,7 @@ class MBACAgent:
         self.evals: list[dict] = []
         self.history: list[dict] = []
         self._model_episodes: TensorDictBase | None = None  # model_mse's, made at its first call
+        self._model_mse: tuple[int, dict] | None = None  # its last value and the updates it saw
         self.logger_state: dict | None = None
         """the recipe's logger as the checkpoint this run resumed from left it (None: a fresh
         run); the recipe saves it with :meth:`save`'s ``extra``"""
@@ -852,15 +853,20 @@ class MBACAgent:
         held-out random-action episodes from the task's sequence-model start
         (``data_reset_mode``): the same episodes at every evaluation, made once from the run's
         seed (a resumed run makes them again) without touching the run's RNG, so a run measures
-        the model on data no update has seen, as the thesis' Figure 5.8 does."""
+        the model on data no update has seen, as the thesis' Figure 5.8 does. A second call
+        without an update between (the stop check's or the final evaluation) reuses the value."""
         cfg = self.cfg
+        if self._model_mse is not None and self._model_mse[0] == self.updates:
+            return self._model_mse[1]
         if self._model_episodes is None:
             steps = max(cfg.traj_len, self.world_model.config.k_init + 30)
             self._model_episodes = alignment_episodes(
                 cfg.env, cfg.action_repeat, episodes=cfg.model_eval_episodes, steps=steps,
                 seed=cfg.seed + MODEL_EPISODES_SEED, reset_mode=get_task(cfg.env).data_reset_mode)
-        return open_loop_mse(self.world_model, self._model_episodes, self.obs_key,
-                             device=cfg.device)
+        mse = open_loop_mse(self.world_model, self._model_episodes, self.obs_key,
+                            device=cfg.device)
+        self._model_mse = (self.updates, mse)
+        return mse
 
     def evaluate_random(self, episodes: int) -> dict:
         """The uniform-random policy on the same evaluation env (the floor to beat)."""
