@@ -279,3 +279,49 @@ def test_balance_support_holds_the_true_cartpole_and_reads_a_real_run(tmp_path, 
     assert "LQR on the probe of z (real env)" in printed and "critic: mean V" in printed
     with pytest.raises(SystemExit, match="no upright start"):
         main(["balance_support", str(tiny_run), "--episodes", "2"])
+
+
+def test_auc_is_the_share_of_rewarded_above_unrewarded_pairs_with_ties_at_half():
+    from mbac_dssm.diagnostics.reward_fit import auc
+
+    positive = torch.tensor([True, False, True, False])
+    assert auc(torch.tensor([3.0, 2.0, 1.0, 0.0]), positive) == pytest.approx(0.75)  # 3 of 4
+    assert auc(torch.tensor([1.0, 1.0, 1.0, 1.0]), positive) == pytest.approx(0.5)
+    assert auc(torch.tensor([2.0, 0.0, 2.0, 1.0]), positive) == pytest.approx(1.0)
+    assert auc(torch.tensor([2.0, 2.0, 0.0, 1.0]), positive) == pytest.approx(0.375)  # 1.5 of 4
+    assert auc(torch.tensor([1.0, 2.0]), torch.tensor([False, False])) != auc(
+        torch.tensor([1.0, 2.0]), torch.tensor([False, False]))  # NaN without a rewarded step
+
+
+def test_a_balanced_fresh_fit_finds_a_rare_reward_that_a_plain_one_underrates():
+    """A reward of 4 on 2 % of the latents (z₀ above its 98th percentile): the balanced loss
+    finds them (AUC near 1, their mean near 4) where a plain fit predicts them lower."""
+    from tensordict import TensorDict
+
+    from mbac_dssm.diagnostics.reward_fit import fresh_fit, score
+    from mbac_dssm.modules.agent import make_reward_module
+
+    torch.manual_seed(0)
+    z = torch.randn(6000, 2)
+    reward = 4.0 * (z[:, :1] > torch.quantile(z[:, 0], 0.98)).float()
+    data = TensorDict(z=z, action=torch.zeros(6000, 1), reward=reward, batch_size=[6000])
+    model = make_reward_module(2, 1, (32, 32), reward_range=(0.0, 4.0))
+    fit, held = data[:4000], data[4000:]
+    balanced = score(fresh_fit(model, fit, balance=True, steps=400, batch_size=512, lr=3e-3),
+                     held)
+    plain = score(fresh_fit(model, fit, balance=False, steps=400, batch_size=512, lr=3e-3),
+                  held)
+    assert balanced["auc"] > 0.97 and abs(balanced["rewarded"] - 4.0) < 1.2
+    assert plain["rewarded"] < balanced["rewarded"]
+
+
+def test_reward_fit_scores_a_real_runs_reward_model_and_two_fresh_fits(tiny_run, capsys):
+    main(["reward_fit", str(tiny_run), "--batches", "4", "--steps", "20"])
+    lines = capsys.readouterr().out.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("reward model"))
+    assert "replayed steps" in lines[head - 1]
+    rows = lines[head + 1:head + 4]
+    assert [r.split("  ")[0] for r in rows] == ["the run's", "fresh, balanced", "fresh, plain"]
+    for row in rows:
+        mse = float(row.split()[-1])
+        assert 0.0 <= mse < 16.0  # the bound is [0, action repeat] per decision

@@ -8,6 +8,6 @@ measures speed against an alternative is in ``benchmarks/``.)
 """
 
 NAMES = ("action_gain_fit", "balance_support", "catch_precision", "critic_values", "fusion_weight",
-         "imagination_support", "latent_probe", "policy_bands", "swingup_reference",
-         "transfer_alignment", "warmup_alignment")
+         "imagination_support", "latent_probe", "policy_bands", "reward_fit",
+         "swingup_reference", "transfer_alignment", "warmup_alignment")
 """the diagnostics, one module of this package each"""
