@@ -143,7 +143,29 @@ def test_compare_transfer_runs_three_methods_on_one_dataset_and_reports(base_run
         assert runs_cfg["data"] == str(cart) and runs_cfg["d_z"] == 3  # same data, base's d_z
     assert summary["methods"]["scratch"]["updates_to_scratch_final_mse30"][0] is not None
     assert (tmp_path / "cmp" / "curves.png").stat().st_size > 10_000
-    assert "| bu |" in (tmp_path / "cmp" / "compare.md").read_text()
+    report = (tmp_path / "cmp" / "compare.md").read_text()
+    assert "| bu |" in report and "## REWO's initial phase" in report
+    phase = summary["initial_phase"]
+    assert set(phase["sooner_than_scratch"]) == {"pt", "bu"}
+    for method, row in summary["methods"].items():
+        end = row["initial_phase_ended_at"][0]
+        assert phase["updates_to_leave"][method]["iqm"] == (end if end >= 0 else 6)
+        assert phase["never_left"][method] == (end < 0)
+
+
+def test_the_initial_phase_estimates_count_a_run_that_never_left_at_its_budget():
+    from mbac_dssm.recipes.compare_transfer import initial_phase_intervals
+
+    est = initial_phase_intervals({"scratch": [700, 720, -1], "pt": [600, 610, 620],
+                                   "bu": [700, 720, 1000]}, 1000, reps=200)
+    # scratch's never-ended run counts at the budget, 1000: the same runs as bu's
+    assert est["updates_to_leave"]["scratch"] == est["updates_to_leave"]["bu"]
+    assert est["updates_to_leave"]["pt"]["iqm"] == pytest.approx(610.0)
+    assert est["never_left"] == {"scratch": 1, "pt": 0, "bu": 0}
+    assert est["sooner_than_scratch"]["pt"]["probability"] == pytest.approx(1.0)  # every pair
+    assert est["sooner_than_scratch"]["bu"]["probability"] == pytest.approx(0.5)  # all ties, halves
+    lo, hi = est["updates_to_leave"]["pt"]["ci"]
+    assert 600 <= lo <= 610 <= hi <= 620
 
 
 def test_a_killed_run_resumes_to_the_same_weights_and_a_used_out_is_refused(tiny_state_data,

@@ -23,6 +23,8 @@ one run folder per method and seed (with its log ``run.log``), and:
   validation MSE-30 with its 95 % stratified-bootstrap interval, the probability that pt / bu
   have a lower one than scratch at matched updates, the IQM curves, and the updates until the
   MSE-30 first reaches scratch's final one (median and IQM over the runs that reached it);
+  and for the updates until REWO's initial phase ends (``initial_phase``) their IQM with its
+  interval and the probability that pt / bu leave it sooner than scratch;
 * the latent manifolds of every run (``<method>-s<seed>/latent_manifold.png``, Figures 5.2, 5.3).
 """
 from __future__ import annotations
@@ -40,6 +42,7 @@ from mbac_dssm.agents.presets import resolve_machine, sequence_model_defaults, w
 from mbac_dssm.evaluation.plots import plot_iqm_bands, plot_seed_bands
 from mbac_dssm.evaluation.report import write_comparison
 from mbac_dssm.evaluation.stats import (IntervalConfig, interval_markdown, interval_report,
+                                        iqm_interval, probability_of_improvement,
                                         steps_to_reach)
 from mbac_dssm.objectives import METHODS
 from mbac_dssm.recipes import train_sequence_model as seq
@@ -158,7 +161,28 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
     intervals = interval_report(finals, curves, target=scratch_final,
                                 higher_is_better=False, reps=cfg.bootstrap_reps,
                                 seed=cfg.bootstrap_seed)
-    return {"scratch_final_val_mse30": scratch_final, "methods": table, "intervals": intervals}
+    return {"scratch_final_val_mse30": scratch_final, "methods": table, "intervals": intervals,
+            "initial_phase": initial_phase_intervals(
+                {m: [r["summary"]["initial_phase_ended_at"] for r in runs]
+                 for m, runs in results.items()}, cfg.updates, reps=cfg.bootstrap_reps,
+                seed=cfg.bootstrap_seed)}
+
+
+def initial_phase_intervals(ends: dict[str, list[int]], updates: int, *, reps: int = 2000,
+                            seed: int = 0) -> dict:
+    """The updates until REWO's initial phase ends, per method (``ends``: every run's, -1 where
+    it never ended, which counts as the run's ``updates``, the least it took): their IQM with
+    its 95 % interval (``updates_to_leave``), the probability that a method's run leaves it
+    sooner than a scratch run (``sooner_than_scratch``, with its interval), and how many runs
+    never left it (``never_left``)."""
+    counted = {m: [e if e >= 0 else updates for e in xs] for m, xs in ends.items()}
+    boot = dict(reps=reps, seed=seed)
+    return {"updates_to_leave": {m: iqm_interval(xs, **boot) for m, xs in counted.items()},
+            "sooner_than_scratch": {
+                m: probability_of_improvement(xs, counted["scratch"], higher_is_better=False,
+                                              **boot)
+                for m, xs in counted.items() if m != "scratch" and "scratch" in counted},
+            "never_left": {m: sum(e < 0 for e in xs) for m, xs in ends.items()}}
 
 
 def mse30_curves(results: dict[str, list[dict]]) -> dict[str, list[dict[int, float]]]:
@@ -204,7 +228,18 @@ def markdown(summary: dict, cfg: Config) -> str:
                      f"{row['kl_z_mean']:.3g} | {probe} |")
     lines += ["", "-1: the initial phase never ended; None: never reached.", "",
               "## Interval estimates", "",
-              *interval_markdown(summary["intervals"], score="MSE-30", step="updates")]
+              *interval_markdown(summary["intervals"], score="MSE-30", step="updates"), "",
+              "## REWO's initial phase", "",
+              "| method | updates to leave it: IQM (95 % CI) | P(sooner than scratch) (95 % CI) "
+              "| runs that never left it |", "|---|---|---|---|"]
+    phase = summary["initial_phase"]
+    for method, est in phase["updates_to_leave"].items():
+        poi = phase["sooner_than_scratch"].get(method)
+        sooner = "-" if poi is None else (f"{poi['probability']:.2f} [{poi['ci'][0]:.2f}, "
+                                          f"{poi['ci'][1]:.2f}]")
+        lines.append(f"| {method} | {est['iqm']:.0f} [{est['ci'][0]:.0f}, {est['ci'][1]:.0f}] "
+                     f"| {sooner} | {phase['never_left'][method]} of {est['runs']} |")
+    lines += ["", "A run that never left the phase counts at its budget of updates."]
     return "\n".join(lines) + "\n"
 
 
