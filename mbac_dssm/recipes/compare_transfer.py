@@ -163,9 +163,8 @@ def summarise(results: dict[str, list[dict]], cfg: Config) -> dict:
                                 seed=cfg.bootstrap_seed)
     return {"scratch_final_val_mse30": scratch_final, "methods": table, "intervals": intervals,
             "initial_phase": initial_phase_intervals(
-                {m: [r["summary"]["initial_phase_ended_at"] for r in runs]
-                 for m, runs in results.items()}, cfg.updates, reps=cfg.bootstrap_reps,
-                seed=cfg.bootstrap_seed)}
+                {m: row["initial_phase_ended_at"] for m, row in table.items()}, cfg.updates,
+                reps=cfg.bootstrap_reps, seed=cfg.bootstrap_seed)}
 
 
 def initial_phase_intervals(ends: dict[str, list[int]], updates: int, *, reps: int = 2000,
