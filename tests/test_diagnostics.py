@@ -295,7 +295,8 @@ def test_auc_is_the_share_of_rewarded_above_unrewarded_pairs_with_ties_at_half()
 
 def test_a_balanced_fresh_fit_finds_a_rare_reward_that_a_plain_one_underrates():
     """A reward of 4 on 2 % of the latents (z₀ above its 98th percentile): the balanced loss
-    finds them (AUC near 1, their mean near 4) where a plain fit predicts them lower."""
+    finds them (AUC near 1, their mean near 4) where a plain fit predicts them lower; a tenth
+    share keeps their order under a lower floor."""
     from tensordict import TensorDict
 
     from mbac_dssm.diagnostics.reward_fit import fresh_fit, score
@@ -307,21 +308,24 @@ def test_a_balanced_fresh_fit_finds_a_rare_reward_that_a_plain_one_underrates():
     data = TensorDict(z=z, action=torch.zeros(6000, 1), reward=reward, batch_size=[6000])
     model = make_reward_module(2, 1, (32, 32), reward_range=(0.0, 4.0))
     fit, held = data[:4000], data[4000:]
-    balanced = score(fresh_fit(model, fit, balance=True, steps=400, batch_size=512, lr=3e-3),
-                     held)
-    plain = score(fresh_fit(model, fit, balance=False, steps=400, batch_size=512, lr=3e-3),
-                  held)
+    fits = {share: score(fresh_fit(model, fit, share=share, steps=400, batch_size=512,
+                                   lr=3e-3), held) for share in (0.5, 0.1, None)}
+    balanced, low, plain = fits[0.5], fits[0.1], fits[None]
     assert balanced["auc"] > 0.97 and abs(balanced["rewarded"] - 4.0) < 1.2
     assert plain["rewarded"] < balanced["rewarded"]
+    # a smaller share: a lower floor, and the order of the predictions kept
+    assert low["unrewarded"] < balanced["unrewarded"] and low["auc"] > 0.95
 
 
-def test_reward_fit_scores_a_real_runs_reward_model_and_two_fresh_fits(tiny_run, capsys):
-    main(["reward_fit", str(tiny_run), "--batches", "4", "--steps", "20"])
+def test_reward_fit_scores_a_real_runs_reward_model_and_fresh_fits_by_share(tiny_run, capsys):
+    main(["reward_fit", str(tiny_run), "--batches", "4", "--steps", "20", "--shares", "0.5",
+          "0.1"])
     lines = capsys.readouterr().out.splitlines()
     head = next(i for i, line in enumerate(lines) if line.startswith("reward model"))
     assert "replayed steps" in lines[head - 1]
-    rows = lines[head + 1:head + 4]
-    assert [r.split("  ")[0] for r in rows] == ["the run's", "fresh, balanced", "fresh, plain"]
+    rows = lines[head + 1:head + 5]
+    assert [r.split("  ")[0] for r in rows] == ["the run's", "fresh, share 0.5",
+                                                "fresh, share 0.1", "fresh, plain"]
     for row in rows:
         mse = float(row.split()[-1])
         assert 0.0 <= mse < 16.0  # the bound is [0, action repeat] per decision

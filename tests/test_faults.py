@@ -247,7 +247,8 @@ MBAC_BAD = [
     ("--seq-len", "50"), ("--device", "bogus"), ("--device", "cuda:7"), ("--preset", "bogus"),
     ("--logger", "bogus"), ("--warmup-reset", "bogus"), ("--conv-precision", "bogus"),
     ("--collect-reset", "upright"), ("--agent-from", "missing.pt"),
-    ("--method", "pt"), ("--init-from", "missing.pt")]
+    ("--method", "pt"), ("--init-from", "missing.pt"), ("--reward-balance-share", "0"),
+    ("--reward-balance-share", "1")]
 
 
 @pytest.mark.parametrize("flag,value", MBAC_BAD)

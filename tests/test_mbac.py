@@ -464,6 +464,43 @@ def test_balanced_reward_loss_gives_rare_rewards_half_the_weight():
     assert balanced.item() == pytest.approx(0.25 * 16)  # the rewarded step's error counts as half
 
 
+class _Level(nn.Module):
+    """One learnable prediction for every step."""
+
+    def __init__(self):
+        super().__init__()
+        self.level = nn.Parameter(torch.zeros(()))
+
+    def forward(self, z, *rest):
+        return self.level.expand(*z.shape[:-1], 1)
+
+
+def test_reward_loss_share_sets_the_floor_of_an_uninformed_model():
+    from mbac_dssm.objectives.reward import RewardModelLoss
+
+    r = torch.zeros(2, 50, 1)
+    r[0, 3] = 4.0  # one rewarded step in a hundred
+    batch = TensorDict({("posterior", "z"): torch.randn(2, 50, 4), "action": torch.rand(2, 50, 1),
+                        ("next", "reward"): r}, batch_size=[2, 50])
+    for share in (0.5, 0.2, 0.05):
+        level = _Level()
+        loss = RewardModelLoss(TensorDictModule(level, in_keys=["z", "action"],
+                                                out_keys=["reward"]),
+                               balance=True, rewarded_share=share)
+        assert loss(batch)["loss_reward"].item() == pytest.approx(0.5 * share * 16)
+        opt = torch.optim.SGD(level.parameters(), lr=0.5)
+        for _ in range(200):
+            opt.zero_grad()
+            loss(batch)["loss_reward"].backward()
+            opt.step()
+        # ½[s (c - 4)² + (1 - s) c²] is least at c = 4 s: the share is the floor's scale
+        assert level.level.item() == pytest.approx(4.0 * share, abs=1e-4)
+    for bad in (0.0, 1.0, -0.1):
+        with pytest.raises(ValueError, match="rewarded_share"):
+            RewardModelLoss(TensorDictModule(_Level(), in_keys=["z", "action"],
+                                             out_keys=["reward"]), rewarded_share=bad)
+
+
 def test_reward_loss_lets_its_share_of_the_gradient_into_the_latents():
     from mbac_dssm.objectives.reward import RewardModelLoss
 

@@ -184,6 +184,10 @@ class MBACConfig(WorldModelTrainingConfig):
     """λ of the λ-returns"""
     reward_balance: bool = True
     """weigh rewarded and unrewarded steps equally in the reward model's loss (sparse reward)"""
+    reward_balance_share: float = 0.5
+    """with --reward-balance, the rewarded steps' share of the reward model's loss, in (0, 1):
+    it scales the floor the model keeps on unrewarded steps by about share / (1 - share)
+    (docs/method.md); 0.5: equal halves"""
     reward_bound: bool = True
     """squash the reward model into the env's range, [0, action repeat] per decision (DMC
     rewards are in [0, 1] per control step); off: an unbounded regression"""
@@ -246,7 +250,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                          "base_frame_updates", "fisher_batches")),
         ("agent", "reward model r(z, u), actor π(u | z), critic V(z), and how they learn "
          "(§2.4.4, Table B.3)",
-         ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance", "reward_bound",
+         ("reward_hidden", "actor_hidden", "critic_hidden", "reward_balance",
+          "reward_balance_share", "reward_bound",
           "reward_shapes_latent", "lr_actor", "lr_critic", "ac_grad_clip", "actor_objective",
           "actor_loc_bound", "return_norm", "value_bound", "entropy_coef", "target_tau", "gamma",
           "lmbda")),
@@ -296,7 +301,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                   "model_eval_episodes"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent"),
-                    open_unit=(*r["open_unit"], "gamma", "target_tau"))
+                    open_unit=(*r["open_unit"], "gamma", "target_tau", "reward_balance_share"))
 
     def validate(self) -> None:
         """The world model's checks (:meth:`WorldModelTrainingConfig.validate`) with the loop's
@@ -312,6 +317,10 @@ class MBACConfig(WorldModelTrainingConfig):
                            ("--collect-reset", self.collect_reset)):
             if mode not in modes:
                 raise ConfigError(f"{flag} {mode}: {self.env} starts in {' or '.join(modes)}")
+        if self.reward_balance_share >= 1.0:
+            raise ConfigError(f"--reward-balance-share must lie in (0, 1), got "
+                              f"{self.reward_balance_share}: at 1 the unrewarded steps weigh "
+                              "nothing")
         if self.seq_len > self.traj_len:
             raise ConfigError(f"--seq-len {self.seq_len} is longer than a trajectory (--traj-len "
                               f"{self.traj_len}): no window would fit inside one")
@@ -458,6 +467,7 @@ class MBACAgent:
             self._load_agent_parts(load_checkpoint(cfg.reward_from), "--reward-from",
                                    ("reward_model.",))
         self.reward_loss = RewardModelLoss(self.agent.reward_model, balance=cfg.reward_balance,
+                                           rewarded_share=cfg.reward_balance_share,
                                            latent_grad=cfg.reward_shapes_latent)
         self.agent.reward_model.requires_grad_(not cfg.freeze_agent)
         reward_groups = [] if cfg.freeze_agent else [

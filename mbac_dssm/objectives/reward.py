@@ -19,15 +19,20 @@ class RewardModelLoss(LossModule):
     latents (the loss' value and the reward model's own gradient are unchanged), as in PlaNet
     and Dreamer, where the reward head shapes the representation.
 
-    With ``balance=True`` the rewarded steps (``r > 0``) and the others weigh half of the loss
-    each whenever a batch holds both, like the skewed reward-prediction sampling of UNREAL
-    (Jaderberg et al., 2017). DMC's swing-up reward is sparse (1 within 8° of upright): in random
-    data ~0.3 % of the decisions earn any, and a plain mean-squared error lets the model predict
-    ~0 everywhere.
+    With ``balance=True`` the rewarded steps (``r > 0``) weigh ``rewarded_share`` of the loss and
+    the others the rest whenever a batch holds both (½ each by default), like the skewed
+    reward-prediction sampling of UNREAL (Jaderberg et al., 2017). DMC's swing-up reward is sparse
+    (1 within 8° of upright): in random data ~0.3 % of the decisions earn any, and a plain
+    mean-squared error lets the model predict ~0 everywhere. The share ``s`` sets the floor
+    the model keeps on unrewarded steps: at a latent where a rewarded step has odds ``ρ`` times
+    its odds in the batch, the loss' minimiser is ``s·ρ / (s·ρ + 1 - s)`` times the rewarded
+    steps' mean there, so where ``ρ`` is small a smaller share scales the floor by about
+    ``s / (1 - s)`` and the order of the predictions stays.
 
     Args:
         reward_model: ``TensorDictModule`` in ``["z", "action"]`` out ``["reward"]``.
         balance: balance rewarded and unrewarded steps in the loss.
+        rewarded_share: with ``balance``, the rewarded steps' share of the loss, in (0, 1).
         latent_grad: the share of the gradient that reaches the latents, in [0, 1] (0: none).
     """
 
@@ -47,12 +52,15 @@ class RewardModelLoss(LossModule):
     tensor_keys: _AcceptedKeys
 
     def __init__(self, reward_model: TensorDictModule, *, balance: bool = False,
-                 latent_grad: float = 0.0):
+                 rewarded_share: float = 0.5, latent_grad: float = 0.0):
         super().__init__()
         if not 0.0 <= latent_grad <= 1.0:
             raise ValueError(f"latent_grad must lie in [0, 1], got {latent_grad!r}")
+        if not 0.0 < rewarded_share < 1.0:
+            raise ValueError(f"rewarded_share must lie in (0, 1), got {rewarded_share!r}")
         self.reward_model = reward_model
         self.balance = balance
+        self.rewarded_share = float(rewarded_share)
         self.latent_grad = float(latent_grad)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
@@ -69,7 +77,8 @@ class RewardModelLoss(LossModule):
         sq = (pred - target).pow(2)
         positive = target > 0
         if self.balance and positive.any() and not positive.all():
-            loss = 0.25 * (sq[positive].mean() + sq[~positive].mean())
+            share = self.rewarded_share
+            loss = 0.5 * (share * sq[positive].mean() + (1.0 - share) * sq[~positive].mean())
         else:
             loss = 0.5 * sq.mean()
         return TensorDict({"loss_reward": loss, "reward_mse": sq.mean().detach(),
