@@ -186,6 +186,28 @@ def test_bfloat16_conv_precision_matches_float32_closely_and_keeps_float32_outpu
         MultiLevelDVBF(WorldModelConfig(**{**config.as_dict(), "conv_precision": "half"}))
 
 
+def test_frame_encoder_norm_keeps_y_off_the_tanh_bounds_where_the_plain_head_saturates():
+    """The head's weights blown up (as a few huge early steps leave them): the thesis' head
+    gives every frame y at the Tanh bounds, one y for all frames; the LayerNorm head keeps y
+    telling the frames apart."""
+    torch.manual_seed(0)
+    config = WorldModelConfig(obs_shape=(3, 32, 32), d_y=8, d_z=3, conv_channels=(8, 16, 32))
+    plain = MultiLevelDVBF(config)
+    normed = MultiLevelDVBF(WorldModelConfig(**{**config.as_dict(), "frame_encoder_norm": True}))
+    x = torch.randint(0, 256, (4, 8, 3, 32, 32), dtype=torch.uint8)
+    for wm in (plain, normed):
+        with torch.no_grad():
+            wm.y_encoder.head.weight.mul_(1e3)
+            wm.y_encoder.head.bias.fill_(50.0)  # every pre-activation pushed one way
+    y_plain, _ = plain.encode(x)
+    y_normed, _ = normed.encode(x)
+    saturated = lambda y: float((y.abs() > 0.99).float().mean())  # noqa: E731
+    assert saturated(y_plain) == 1.0 and y_plain.flatten(0, 1).std(0).max() < 1e-3
+    assert saturated(y_normed) < 0.5 and y_normed.flatten(0, 1).std(0).mean() > 0.1
+    assert "y_encoder.norm.weight" in normed.state_dict()
+    assert "y_encoder.norm.weight" not in plain.state_dict()  # the thesis' head: old checkpoints
+
+
 def test_auto_conv_precision_is_bfloat16_only_on_a_cpu_with_native_support():
     from mbac_dssm.modules.networks import resolve_conv_precision
 

@@ -278,7 +278,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "freeze_agent", "agent_waits_for_model",
                                                "warmup_restarts", "imagine_support",
                                                "reward_shapes_latent", "base_frame_updates",
-                                               "model_eval_episodes")
+                                               "model_eval_episodes", "reward_balance_share")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,

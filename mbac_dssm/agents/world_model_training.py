@@ -110,6 +110,10 @@ class WorldModelTrainingConfig:
     """with --initial-phase-measurement, that reconstruction draws z from q_meas(z | y) even
     under --initial-phase-means, so that q_meas learns how sharply the observations fix each
     dimension of z, and the fusion weighs it by that beside a sharp transition (docs/method.md)"""
+    frame_encoder_norm: bool = False
+    """pixels: a LayerNorm on the frame encoder's mean before its Tanh (SAC-AE, DrQ), so that
+    the Tanh cannot saturate on every frame (y the same for all, nothing reaches z: REWO's
+    initial phase never ends); off: the thesis' head"""
     filter_scale_floor: float = 0.0
     """σ_f added in quadrature to the transition's scale where the filter fuses it with the
     measurement (and in KL_z's prior), not in imagination: beside a sharp, frozen base transition
@@ -176,7 +180,8 @@ class WorldModelTrainingConfig:
          "(Appendix A.1, Tables B.1-B.3)",
          ("d_y", "d_z", "k_init", "conv_channels", "vector_hidden", "z_hidden", "y_dec_hidden",
           "transition_hidden", "init_hidden", "obs_scale", "batch_size", "seq_len", "lr_model",
-          "grad_clip", "conv_precision", "mlp_precision", "filter_scale_floor")),
+          "grad_clip", "conv_precision", "mlp_precision", "frame_encoder_norm",
+          "filter_scale_floor")),
         ("REWO", "the reconstruction constraint and its initial phase (§2.2.4, Algorithm 2)",
          ("zeta_rec", "nu_rec", "lambda_rec_init", "tau1", "tau2", "ma_rate", "lambda_rec_step",
           "initial_phase_means", "initial_phase_measurement", "measurement_draws",
@@ -194,7 +199,8 @@ class WorldModelTrainingConfig:
                                                 "action_gain", "action_gain_fixed",
                                                 "init_task_parts", "initial_phase_kl_z",
                                                 "lambda_rec_step", "noise_ramp_updates",
-                                                "measurement_draws", "filter_scale_floor")
+                                                "measurement_draws", "filter_scale_floor",
+                                                "frame_encoder_norm")
     """fields that configs saved before them lack: a resumed run takes their defaults"""
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {"initial_phase_measurement_every": 1}
     """levers removed since (their measurements are in docs/results.md), with the value the
@@ -256,7 +262,8 @@ class WorldModelTrainingConfig:
             z_hidden=self.z_hidden, y_dec_hidden=self.y_dec_hidden,
             transition_hidden=self.transition_hidden, init_hidden=self.init_hidden,
             obs_scale=self.obs_scale, action_gain=self.action_gain,
-            filter_scale_floor=self.filter_scale_floor)
+            filter_scale_floor=self.filter_scale_floor,
+            frame_encoder_norm=self.frame_encoder_norm)
 
 
 class MissingFisherError(ConfigError):

@@ -158,11 +158,13 @@ def _conv_out(size: int, n_layers: int) -> int:
 
 class ConvEncoder(nn.Module, _ConvPrecision):
     """``q(y | x)`` for frames: conv 5×5 stride 2 layers (32/64/128 in Table B.2), ReLU, then a
-    linear Gaussian head with a Tanh mean. Input float ``[..., 3, H, W]`` in [0, 1]; outputs are
-    float32 whatever ``precision`` (``"float32"`` or ``"bfloat16"``) the convolutions run in."""
+    linear Gaussian head with a Tanh mean (with ``layer_norm``, a LayerNorm over the mean's
+    pre-activations before the Tanh, as SAC-AE's and DrQ's encoder heads). Input float
+    ``[..., 3, H, W]`` in [0, 1]; outputs are float32 whatever ``precision`` (``"float32"`` or
+    ``"bfloat16"``) the convolutions run in."""
 
     def __init__(self, image_size: int, d_y: int, channels: Sequence[int] = (32, 64, 128),
-                 min_scale: float = 1e-3, precision: str = "float32"):
+                 min_scale: float = 1e-3, precision: str = "float32", layer_norm: bool = False):
         super().__init__()
         self._init_precision(precision)
         layers: list[nn.Module] = []
@@ -173,6 +175,7 @@ class ConvEncoder(nn.Module, _ConvPrecision):
         self.conv = nn.Sequential(*layers, nn.Flatten())
         side = _conv_out(image_size, len(channels))
         self.head = nn.Linear(c_in * side * side, 2 * d_y)
+        self.norm = nn.LayerNorm(d_y) if layer_norm else nn.Identity()
         self.min_scale = min_scale
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -181,7 +184,7 @@ class ConvEncoder(nn.Module, _ConvPrecision):
         with self._autocast(x):
             h = self.conv(x)
         loc, raw = self.head(h.float()).reshape(*batch, -1).chunk(2, dim=-1)
-        return torch.tanh(loc), scale_from_raw(raw, self.min_scale)
+        return torch.tanh(self.norm(loc)), scale_from_raw(raw, self.min_scale)
 
 
 class ConvDecoder(nn.Module, _ConvPrecision):

@@ -79,6 +79,10 @@ class WorldModelConfig:
     (initialised to 1), a task-specific parameter outside ψ: a heavier body answers the same
     torque with less acceleration, so a frozen base transition keeps the base's dynamics (and
     latent coordinates) while ``g`` learns how strongly this body responds to the motor"""
+    frame_encoder_norm: bool = False
+    """a LayerNorm on the frame encoder's mean before its Tanh (SAC-AE's and DrQ's encoder
+    head): the pre-activations keep unit scale across y, so the Tanh cannot saturate on every
+    frame at once (a saturated encoder gives every frame the same y and nothing reaches z)"""
     filter_scale_floor: float = 0.0
     """σ_f added in quadrature to the transition's scale where the filter takes it as z's prior
     (the fusion and KL_z's prior: ``sqrt(σ_trans² + σ_f²)``), not in imagination: process-noise
@@ -226,7 +230,8 @@ class MultiLevelDVBF(nn.Module):
             raise ValueError(f"filter_scale_floor must be >= 0, got {c.filter_scale_floor}")
         if c.pixels:
             self.y_encoder = ConvEncoder(c.obs_shape[-1], c.d_y, c.conv_channels, c.min_scale,
-                                         precision=c.conv_precision)
+                                         precision=c.conv_precision,
+                                         layer_norm=c.frame_encoder_norm)
             self.x_decoder = ConvDecoder(c.obs_shape[-1], c.d_y, c.conv_channels,
                                          precision=c.conv_precision)
         else:
