@@ -301,7 +301,7 @@ class MBACConfig(WorldModelTrainingConfig):
                                   "model_eval_episodes"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
                     unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent"),
-                    open_unit=(*r["open_unit"], "gamma", "target_tau", "reward_balance_share"))
+                    open_unit=(*r["open_unit"], "gamma", "target_tau"))
 
     def validate(self) -> None:
         """The world model's checks (:meth:`WorldModelTrainingConfig.validate`) with the loop's
@@ -317,10 +317,9 @@ class MBACConfig(WorldModelTrainingConfig):
                            ("--collect-reset", self.collect_reset)):
             if mode not in modes:
                 raise ConfigError(f"{flag} {mode}: {self.env} starts in {' or '.join(modes)}")
-        if self.reward_balance_share >= 1.0:
+        if not 0.0 < self.reward_balance_share < 1.0:  # 0 or 1: one kind of step weighs nothing
             raise ConfigError(f"--reward-balance-share must lie in (0, 1), got "
-                              f"{self.reward_balance_share}: at 1 the unrewarded steps weigh "
-                              "nothing")
+                              f"{self.reward_balance_share}")
         if self.seq_len > self.traj_len:
             raise ConfigError(f"--seq-len {self.seq_len} is longer than a trajectory (--traj-len "
                               f"{self.traj_len}): no window would fit inside one")

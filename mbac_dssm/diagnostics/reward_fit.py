@@ -88,7 +88,8 @@ def fresh_fit(model: TensorDictModule, data: TensorDict, *, share: float | None,
         if module is not fresh and hasattr(module, "reset_parameters"):
             module.reset_parameters()
     fresh.requires_grad_(True)
-    loss = RewardModelLoss(fresh, balance=share is not None, rewarded_share=share or 0.5)
+    loss = (RewardModelLoss(fresh) if share is None else
+            RewardModelLoss(fresh, balance=True, rewarded_share=share))
     opt = torch.optim.Adam(fresh.parameters(), lr=lr)
     for _ in range(steps):
         pick = data[torch.randint(0, len(data), (batch_size,))]
