@@ -1024,6 +1024,24 @@ def test_compare_plots_the_model_mse30_of_the_methods_whose_runs_all_measured_it
                     ) == "1.23, -"
 
 
+def test_a_log_panel_stops_below_one_diverged_point_and_keeps_the_others_on_the_axis(tmp_path):
+    """One open-loop MSE of 10¹² among values near 0.05 would set a log axis alone; the axis
+    stops at 100x the panel's 90th percentile instead, and a panel without such a point is left
+    to matplotlib."""
+    from mbac_dssm.evaluation.plots import log_panel_top, plot_seed_bands
+
+    healthy = [[0.12, 0.06, 0.05, 0.04], [0.13, 0.07, 0.05, 0.03]]
+    diverged = [[6e11, 0.1, 0.06, 0.04]]
+    top = log_panel_top([healthy, diverged])
+    assert top is not None and 0.13 * 100 >= top >= 0.05 * 100  # 100x the bulk, far below 6e11
+    assert log_panel_top([healthy]) is None
+    assert log_panel_top([[[float("nan"), 0.0]]]) is None
+    xs = [10, 16, 24, 32]
+    out = plot_seed_bands({"MSE-30": {"a": (xs, healthy), "b": (xs, diverged)}},
+                          tmp_path / "bands.png", x_label="env steps", log_panels=["MSE-30"])
+    assert out.stat().st_size > 0
+
+
 def test_stop_return_ends_the_run_only_on_an_evaluation_of_final_episodes_that_reaches_it(
         tmp_path):
     """A periodic evaluation above --stop-return is not enough: the run stops only where the

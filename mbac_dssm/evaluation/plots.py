@@ -54,12 +54,27 @@ def plot_curves(history: Sequence[Mapping[str, float]], keys: Sequence[str], out
     return _save(fig, out)
 
 
+def log_panel_top(ys: Sequence, spread: float = 100.0) -> float | None:
+    """The top of a log-scaled panel's y-axis: ``spread`` times the 90th percentile of its finite
+    positive values, or ``None`` where no value lies above that (the axis is left to
+    matplotlib). One diverged point (an open-loop MSE of 10¹² among values of 0.05) otherwise
+    sets the axis and flattens every other curve onto its floor."""
+    values = np.concatenate([np.asarray(y, dtype=float).ravel() for y in ys]) if len(ys) else \
+        np.empty(0)
+    values = values[np.isfinite(values) & (values > 0)]
+    if not values.size:
+        return None
+    top = spread * float(np.percentile(values, 90))
+    return top if float(values.max()) > top else None
+
+
 def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Sequence]]],
                     out: str | Path, *, x_label: str, title: str = "",
                     log_panels: Sequence[str] = ()) -> Path:
     """Curves of several methods over seeds: per panel ``{method: (xs, ys)}`` with ``ys`` one
     row per seed; the line is the mean over seeds, the band their min-max. A method keeps its
-    colour in every panel, also where another panel leaves it out."""
+    colour in every panel, also where another panel leaves it out. A log panel's axis stops at
+    :func:`log_panel_top` (its title then says so)."""
     plt = pyplot()
     from matplotlib.ticker import MaxNLocator
 
@@ -77,6 +92,10 @@ def plot_seed_bands(panels: Mapping[str, Mapping[str, tuple[Sequence[float], Seq
         ax.xaxis.set_major_locator(MaxNLocator(5))
         if panel in log_panels:
             ax.set_yscale("log")
+            top = log_panel_top([ys for _, ys in curves.values()])
+            if top is not None:
+                ax.set_ylim(top=top)
+                ax.set_title(f"{panel}\n(values above {top:.3g} off the axis)", fontsize=10)
     axes.flat[0].legend(fontsize=8)
     fig.suptitle(f"{title}\n(line: mean over seeds, band: min-max)".strip(), fontsize=9)
     fig.tight_layout()
