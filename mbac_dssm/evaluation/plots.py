@@ -59,8 +59,7 @@ def log_panel_top(ys: Sequence, spread: float = 100.0) -> float | None:
     positive values, or ``None`` where no value lies above that (the axis is left to
     matplotlib). One diverged point (an open-loop MSE of 10¹² among values of 0.05) otherwise
     sets the axis and flattens every other curve onto its floor."""
-    values = np.concatenate([np.asarray(y, dtype=float).ravel() for y in ys]) if len(ys) else \
-        np.empty(0)
+    values = np.concatenate([np.asarray(y, dtype=float).ravel() for y in ys] or [np.empty(0)])
     values = values[np.isfinite(values) & (values > 0)]
     if not values.size:
         return None
