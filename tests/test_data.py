@@ -98,3 +98,52 @@ def test_show_draws_pixel_frames(pixel_dataset, tmp_path):
 def test_opening_a_folder_that_is_not_a_dataset_says_how_to_make_one(tmp_path):
     with pytest.raises(FileNotFoundError, match="mbac_dssm.data collect"):
         SequenceDataset(tmp_path)
+
+
+def _replay_with_one_reward(tmp_path, episodes=6, steps=20, rewarded=(3, 7)):
+    """A replay of ``episodes`` x ``steps`` decisions whose only reward is at ``rewarded``
+    (episode, step; None: no reward)."""
+    from tensordict import TensorDict
+    from mbac_dssm.data.replay import make_replay_buffer
+    n = episodes * steps
+    reward = torch.zeros(n, 1)
+    if rewarded is not None:
+        reward[rewarded[0] * steps + rewarded[1]] = 1.0
+    data = TensorDict({"observation": torch.arange(n, dtype=torch.float32)[:, None],
+                       "episode": torch.arange(n) // steps, "step": torch.arange(n) % steps,
+                       ("next", "reward"): reward}, [n])
+    buffer = make_replay_buffer(tmp_path / "replay", 1000, seq_len=8)
+    buffer.extend(data)
+    return buffer
+
+
+def test_rewarded_windows_hold_the_reward_and_stay_inside_their_episode(tmp_path):
+    from mbac_dssm.data.replay import replay_loader
+    torch.manual_seed(0)
+    buffer = _replay_with_one_reward(tmp_path)
+    uniform, rewarded = (replay_loader(buffer, 8, 8, rewarded_share=s) for s in (0.0, 0.25))
+    held = {0.0: 0.0, 0.25: 0.0}
+    starts = set()
+    for _ in range(200):
+        for share, loader in ((0.0, uniform), (0.25, rewarded)):
+            batch = loader.sample()
+            assert batch.batch_size == (8, 8)
+            assert (batch["episode"] == batch["episode"][:, :1]).all()
+            assert (batch["step"] == batch["step"][:, :1] + torch.arange(8)).all()
+            hits = (batch["next", "reward"].squeeze(-1) > 0).any(-1)
+            held[share] += float(hits.sum()) / 200
+            if share:
+                assert hits[-2:].all()  # round(0.25 x 8) windows hold the reward
+                starts.update(batch["step"][-2:, 0].tolist())
+    # uniform: 8 windows x 8 of the 6 x 13 starts hold it, ~0.82 a batch; rewarded: 2 + that
+    assert 0.5 < held[0.0] < 1.2 and 2.5 < held[0.25] < 3.3
+    assert starts == set(range(0, 8))  # the reward at step 7: every place in the window
+
+
+def test_rewarded_windows_fall_back_to_uniform_without_reward_and_refuse_a_bad_share(tmp_path):
+    from mbac_dssm.data.replay import replay_loader
+    buffer = _replay_with_one_reward(tmp_path, rewarded=None)
+    batch = replay_loader(buffer, 4, 8, rewarded_share=1.0).sample()
+    assert batch.batch_size == (4, 8) and not (batch["next", "reward"] > 0).any()
+    with pytest.raises(ValueError, match="rewarded_share"):
+        replay_loader(buffer, 4, 8, rewarded_share=1.5)

@@ -145,6 +145,12 @@ class MBACConfig(WorldModelTrainingConfig):
     surprising start is kept; summary.json lists each start's KL_z (warmup_kl_z)"""
     buffer_size: int = 150_000
     """replay capacity in decisions (Table B.3: 150000)"""
+    replay_rewarded_share: float = 0.0
+    """share of each replayed batch's windows drawn to hold a rewarded step (the rest uniform,
+    as the thesis): on a sparse reward the reward model sees the reward in every batch, where
+    uniform windows of a pendulum's warm-up hold one in a few per cent of the batches and the
+    reward model learns that there is none; the ψ Fisher a run saves still reads uniform
+    windows; 0: uniform windows (the thesis)"""
     lr_model: float = 5e-4
     """sequence-model (and reward-model) Adam learning rate (Table B.3)"""
     lr_actor: float = 1e-4
@@ -262,7 +268,7 @@ class MBACConfig(WorldModelTrainingConfig):
          ("expl_noise", "init_steps", "warmup_reset", "collect_reset")),
         ("collection", "Algorithm 1's loop: decisions, updates per decision, replay",
          ("action_repeat", "traj_len", "collect_every", "collect_workers", "warmup_updates",
-          "warmup_restarts", "buffer_size")),
+          "warmup_restarts", "buffer_size", "replay_rewarded_share")),
         ("evaluation", "how the agent is measured (deterministic policy, DMC's start)",
          ("eval_every", "eval_episodes", "final_episodes", "model_eval_episodes")),
         (*LOGGING_FLAGS[:2], (*LOGGING_FLAGS[2], "log_every", "checkpoint_every")),
@@ -278,7 +284,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                                "freeze_agent", "agent_waits_for_model",
                                                "warmup_restarts", "imagine_support",
                                                "reward_shapes_latent", "base_frame_updates",
-                                               "model_eval_episodes", "reward_balance_share")
+                                               "model_eval_episodes", "reward_balance_share",
+                                               "replay_rewarded_share")
     REMOVED_FIELDS: ClassVar[dict[str, object]] = {**WorldModelTrainingConfig.REMOVED_FIELDS,
                                                     "imagine_noise": 1.0, "expl_epsilon": 0.0,
                                                     "freeze_reward": False,
@@ -300,7 +307,8 @@ class MBACConfig(WorldModelTrainingConfig):
                                   "imagine_starts", "actor_loc_bound", "base_frame_updates",
                                   "model_eval_episodes"),
                     positive=(*r["positive"], "lr_actor", "lr_critic"),
-                    unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent"),
+                    unit=(*r["unit"], "lmbda", "imagine_reward_share", "reward_shapes_latent",
+                          "replay_rewarded_share"),
                     open_unit=(*r["open_unit"], "gamma", "target_tau"))
 
     def validate(self) -> None:
@@ -503,7 +511,8 @@ class MBACAgent:
             self._make_workers("eval", cfg.seed + 1000, self.eval_len)), self.world_model)
         self.random_policy = UniformRandomPolicy(action_spec, seed=cfg.seed)
         self.replay = make_replay_buffer(self._scratch(), cfg.buffer_size, cfg.seq_len)
-        self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device)
+        self.loader = replay_loader(self.replay, cfg.batch_size, cfg.seq_len, cfg.device,
+                                    cfg.replay_rewarded_share)
         self.counters = {"updates": 0, "decisions": 0, "episodes": 0, "wall_s": 0.0,
                          "collected_at": 0, "agent_trains_from": -1}
         self.evals: list[dict] = []
@@ -886,7 +895,9 @@ class MBACAgent:
 
     def transfer_payload(self) -> dict:
         """ψ* and the Fisher on replayed windows: what a later ``pt`` / ``bu`` run reads."""
-        return transfer_payload_of(self.world_model, self.loader, self.obs_key,
+        uniform = replay_loader(self.replay, self.cfg.batch_size, self.cfg.seq_len,
+                                self.cfg.device)
+        return transfer_payload_of(self.world_model, uniform, self.obs_key,
                                    self.cfg.fisher_batches)
 
     # -- checkpoints ---------------------------------------------------------------------------

@@ -57,18 +57,58 @@ class SequenceLoader:
         batch_size: windows per batch (B).
         seq_len: steps per window (T).
         device: where batches go (pixels stay uint8; the model converts them).
+        rewarded_share: share of the B windows drawn to hold a rewarded step (``reward_key``
+            > 0): a rewarded step uniform over those stored, its place in the window uniform
+            over those that keep the window inside its trajectory; the rest (and all of them
+            while no such window exists) from the buffer's sampler. On a sparse reward the
+            reward model then sees the reward in every batch instead of in a few per cent of
+            them (docs/method.md); 0: the sampler's windows only.
+        reward_key: the reward that ``rewarded_share`` looks at.
     """
 
     def __init__(self, buffer: ReplayBuffer, batch_size: int, seq_len: int,
-                 device: str | torch.device = "cpu"):
+                 device: str | torch.device = "cpu", rewarded_share: float = 0.0,
+                 reward_key=("next", "reward")):
+        if not 0.0 <= rewarded_share <= 1.0:
+            raise ValueError(f"rewarded_share must lie in [0, 1], got {rewarded_share!r}")
         self.buffer = buffer
         self.batch_size = int(batch_size)
         self.seq_len = int(seq_len)
         self.device = torch.device(device)
+        self.rewarded_windows = round(rewarded_share * self.batch_size)
+        self.reward_key = reward_key
 
     def sample(self) -> TensorDictBase:
-        batch = self.buffer.sample(self.batch_size * self.seq_len)
-        return batch.reshape(self.batch_size, self.seq_len).to(self.device, non_blocking=True)
+        rewarded = self._rewarded_windows(self.rewarded_windows) if self.rewarded_windows else None
+        k = 0 if rewarded is None else rewarded.shape[0]
+        batch = self.buffer.sample((self.batch_size - k) * self.seq_len) if k < self.batch_size \
+            else None
+        batch = batch.reshape(-1, self.seq_len) if batch is not None else None
+        if rewarded is not None:
+            batch = rewarded if batch is None else torch.cat([batch, rewarded.select(
+                *batch.keys(include_nested=True, leaves_only=True))])
+        return batch.to(self.device, non_blocking=True)
+
+    def _rewarded_windows(self, k: int) -> TensorDictBase | None:
+        """Up to ``k`` ``[T]`` windows of stored steps, each holding a rewarded step and lying
+        inside one trajectory (consecutive ``"step"`` of one ``"episode"``); None: none."""
+        storage, steps = self.buffer.storage, self.seq_len
+        n = len(storage)
+        if n < steps:
+            return None
+        stored = storage[:n]
+        rewarded = (stored.get(self.reward_key).reshape(n) > 0).nonzero().squeeze(-1)
+        if not rewarded.numel():
+            return None
+        draws = 4 * k  # a draw whose window crosses a trajectory's end is dropped
+        start = (rewarded[torch.randint(rewarded.numel(), (draws,))]
+                 - torch.randint(steps, (draws,))).clamp(0, n - steps)
+        index = start[:, None] + torch.arange(steps)
+        episode, step = stored.get(TRAJ_KEY)[index], stored.get("step")[index]
+        inside = ((episode == episode[:, :1]).all(-1)
+                  & (step == step[:, :1] + torch.arange(steps)).all(-1))
+        index = index[inside][:k]
+        return storage[index.reshape(-1)].reshape(-1, steps) if index.shape[0] else None
 
     def __iter__(self):
         while True:

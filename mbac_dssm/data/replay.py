@@ -37,9 +37,11 @@ def make_replay_buffer(folder: str | Path, capacity: int, seq_len: int) -> Repla
 
 
 def replay_loader(buffer: ReplayBuffer, batch_size: int, seq_len: int,
-                  device: str | torch.device = "cpu") -> SequenceLoader:
-    """``[B, T]`` windows of a buffer built by :func:`make_replay_buffer`."""
-    return SequenceLoader(buffer, batch_size, seq_len, device)
+                  device: str | torch.device = "cpu", rewarded_share: float = 0.0
+                  ) -> SequenceLoader:
+    """``[B, T]`` windows of a buffer built by :func:`make_replay_buffer`, ``rewarded_share``
+    of them holding a rewarded step (:class:`SequenceLoader`)."""
+    return SequenceLoader(buffer, batch_size, seq_len, device, rewarded_share)
 
 
 def dump_replay(buffer: ReplayBuffer, folder: str | Path) -> dict:
