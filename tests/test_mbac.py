@@ -380,9 +380,25 @@ def test_mbac_with_bu_from_a_state_model_and_an_agent_from_another_run(tmp_path)
     with pytest.raises(ConfigError, match="--freeze-agent keeps a loaded agent"):
         mbac.main(config(env="pendulum-pixels", freeze_agent=True, out=str(tmp_path / "x"),
                          **tiny))
-    with pytest.raises(ConfigError, match="--agent-waits-for-model holds a loaded agent"):
-        mbac.main(config(env="pendulum-pixels", agent_waits_for_model=True,
-                         out=str(tmp_path / "x"), **tiny))
+    with pytest.raises(ConfigError, match="--agent-waits-for-model holds the agent"):
+        mbac.main(config(env="pendulum-pixels", agent_waits_for_model=True, freeze_agent=True,
+                         agent_from=donor_path, out=str(tmp_path / "x"), **tiny))
+    # a fresh agent waits as a loaded one: held while ζ_rec is unmet, whatever the updates
+    for steps in (240, 320):
+        held = mbac.main(config(env="pendulum-pixels", zeta_rec=-1e9, agent_waits_for_model=True,
+                                out=str(tmp_path / f"fresh-held-{steps}"),
+                                **dict(tiny, env_steps=steps)))
+        assert held["agent_trains_from"] == -1
+    agents = [load_checkpoint(tmp_path / f"fresh-held-{steps}" / "checkpoint.pt")["agent"]
+              for steps in (240, 320)]
+    assert all(torch.equal(agents[0][k], v) for k, v in agents[1].items()
+               if k.startswith(("actor.", "critic.")))
+    assert any(not torch.equal(agents[0][k], v) for k, v in agents[1].items()
+               if k.startswith("reward_model."))
+    waited = mbac.main(config(env="pendulum-pixels", zeta_rec=1e9, lambda_rec_init=1.0,
+                              agent_waits_for_model=True, out=str(tmp_path / "fresh-waited"),
+                              **tiny))
+    assert waited["agent_trains_from"] == tiny["warmup_updates"]
 
 
 def test_held_out_restores_each_parameters_flag_where_torchrls_hold_out_net_does_not():

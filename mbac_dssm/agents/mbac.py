@@ -95,9 +95,11 @@ class MBACConfig(WorldModelTrainingConfig):
     right: in the main job's pixel stage it balanced ~1,000 updates sooner than the trained one
     (docs/results.md, "Why every pixel stage first falls to 0")"""
     agent_waits_for_model: bool = False
-    """with --agent-from: the loaded actor and critic act as loaded, with no actor-critic step,
-    until REWO's λ_rec first relaxes to 1 in the main phase (the world model's objective is the
-    ELBO again); from then on they train as usual. The reward model trains throughout"""
+    """the actor and critic (loaded with --agent-from, or fresh) act as they are, with no
+    actor-critic step, until REWO's λ_rec first relaxes to 1 in the main phase (the world
+    model's objective is the ELBO again); from then on they train as usual. The reward model
+    trains throughout. A fresh agent then does not learn in the imagination of a model that
+    does not yet reconstruct (docs/method.md)"""
     out: str | None = None
     """run folder (default: runs/mbac-<env>-<method>-s<seed>)"""
     env_steps: int = 60_000
@@ -148,9 +150,9 @@ class MBACConfig(WorldModelTrainingConfig):
     replay_rewarded_share: float = 0.0
     """share of each replayed batch's windows drawn to hold a rewarded step (the rest uniform,
     as the thesis): on a sparse reward the reward model sees the reward in every batch, where
-    uniform windows of a pendulum's warm-up hold one in a few per cent of the batches and the
-    reward model learns that there is none; the ψ Fisher a run saves still reads uniform
-    windows; 0: uniform windows (the thesis)"""
+    uniform windows of the pendulum's early replay often hold none and the reward model learns
+    that there is none (docs/method.md); the ψ Fisher a run saves still reads uniform windows;
+    0: uniform windows (the thesis)"""
     lr_model: float = 5e-4
     """sequence-model (and reward-model) Adam learning rate (Table B.3)"""
     lr_actor: float = 1e-4
@@ -366,10 +368,9 @@ class MBACConfig(WorldModelTrainingConfig):
                               "--init-task-parts would load them from the base, "
                               "--warmup-restarts draw them anew: give --warmup-restarts 0 and "
                               "not --init-task-parts")
-        if self.agent_waits_for_model and (self.freeze_agent or not self.agent_from):
-            raise ConfigError("--agent-waits-for-model holds a loaded agent until the world model "
-                              "settles: give --agent-from, and not --freeze-agent (which holds "
-                              "it for the whole run)")
+        if self.agent_waits_for_model and self.freeze_agent:
+            raise ConfigError("--agent-waits-for-model holds the agent until the world model "
+                              "settles, --freeze-agent for the whole run: give one")
 
 
 def base_kl_z(checkpoint: str | Path | None, rows: int = 4) -> float | None:
@@ -763,7 +764,7 @@ class MBACAgent:
         return logs
 
     def _agent_may_train(self) -> bool:
-        """False while ``agent_waits_for_model`` holds the loaded agent: until REWO's λ_rec
+        """False while ``agent_waits_for_model`` holds the agent: until REWO's λ_rec
         first relaxes to 1 in the main phase (the update is kept in ``agent_trains_from``)."""
         if not self.cfg.agent_waits_for_model:
             return True

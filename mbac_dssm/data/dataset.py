@@ -61,8 +61,8 @@ class SequenceLoader:
             > 0): a rewarded step uniform over those stored, its place in the window uniform
             over those that keep the window inside its trajectory; the rest (and all of them
             while no such window exists) from the buffer's sampler. On a sparse reward the
-            reward model then sees the reward in every batch instead of in a few per cent of
-            them (docs/method.md); 0: the sampler's windows only.
+            reward model then sees the reward in every batch (docs/method.md); 0: the
+            sampler's windows only.
         reward_key: the reward that ``rewarded_share`` looks at.
     """
 
