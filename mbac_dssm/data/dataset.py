@@ -79,27 +79,23 @@ class SequenceLoader:
         self.reward_key = reward_key
 
     def sample(self) -> TensorDictBase:
-        rewarded = self._rewarded_windows(self.rewarded_windows) if self.rewarded_windows else None
-        k = 0 if rewarded is None else rewarded.shape[0]
-        batch = self.buffer.sample((self.batch_size - k) * self.seq_len) if k < self.batch_size \
-            else None
-        batch = batch.reshape(-1, self.seq_len) if batch is not None else None
-        if rewarded is not None:
-            batch = rewarded if batch is None else torch.cat([batch, rewarded.select(
-                *batch.keys(include_nested=True, leaves_only=True))])
+        windows = [self._rewarded_windows(self.rewarded_windows)] if self.rewarded_windows else []
+        windows = [w for w in windows if w.shape[0]]
+        uniform = self.batch_size - sum(w.shape[0] for w in windows)
+        if uniform:  # the sampler's windows first, then the rewarded ones
+            windows.insert(0, self.buffer.sample(uniform * self.seq_len).reshape(-1, self.seq_len))
+        batch = windows[0] if len(windows) == 1 else torch.cat(windows)
         return batch.to(self.device, non_blocking=True)
 
-    def _rewarded_windows(self, k: int) -> TensorDictBase | None:
-        """Up to ``k`` ``[T]`` windows of stored steps, each holding a rewarded step and lying
-        inside one trajectory (consecutive ``"step"`` of one ``"episode"``); None: none."""
+    def _rewarded_windows(self, k: int) -> TensorDictBase:
+        """Up to ``k`` windows ``[≤ k, T]`` of stored steps, each holding a rewarded step and
+        lying inside one trajectory (consecutive ``"step"`` of one ``"episode"``)."""
         storage, steps = self.buffer.storage, self.seq_len
         n = len(storage)
-        if n < steps:
-            return None
         stored = storage[:n]
         rewarded = (stored.get(self.reward_key).reshape(n) > 0).nonzero().squeeze(-1)
-        if not rewarded.numel():
-            return None
+        if n < steps or not rewarded.numel():
+            return stored[:0].reshape(0, steps)
         draws = 4 * k  # a draw whose window crosses a trajectory's end is dropped
         start = (rewarded[torch.randint(rewarded.numel(), (draws,))]
                  - torch.randint(steps, (draws,))).clamp(0, n - steps)
@@ -107,8 +103,7 @@ class SequenceLoader:
         episode, step = stored.get(TRAJ_KEY)[index], stored.get("step")[index]
         inside = ((episode == episode[:, :1]).all(-1)
                   & (step == step[:, :1] + torch.arange(steps)).all(-1))
-        index = index[inside][:k]
-        return storage[index.reshape(-1)].reshape(-1, steps) if index.shape[0] else None
+        return storage[index[inside][:k].reshape(-1)].reshape(-1, steps)
 
     def __iter__(self):
         while True:
