@@ -79,23 +79,24 @@ class SequenceLoader:
         self.reward_key = reward_key
 
     def sample(self) -> TensorDictBase:
-        windows = [self._rewarded_windows(self.rewarded_windows)] if self.rewarded_windows else []
-        windows = [w for w in windows if w.shape[0]]
-        uniform = self.batch_size - sum(w.shape[0] for w in windows)
-        if uniform:  # the sampler's windows first, then the rewarded ones
-            windows.insert(0, self.buffer.sample(uniform * self.seq_len).reshape(-1, self.seq_len))
+        rewarded = self._rewarded_windows(self.rewarded_windows) if self.rewarded_windows else None
+        uniform = self.batch_size - (0 if rewarded is None else rewarded.shape[0])
+        # the sampler's windows first, then the rewarded ones
+        windows = [self.buffer.sample(uniform * self.seq_len).reshape(-1, self.seq_len)] \
+            if uniform else []
+        windows += [] if rewarded is None else [rewarded]
         batch = windows[0] if len(windows) == 1 else torch.cat(windows)
         return batch.to(self.device, non_blocking=True)
 
-    def _rewarded_windows(self, k: int) -> TensorDictBase:
+    def _rewarded_windows(self, k: int) -> TensorDictBase | None:
         """Up to ``k`` windows ``[≤ k, T]`` of stored steps, each holding a rewarded step and
-        lying inside one trajectory (consecutive ``"step"`` of one ``"episode"``)."""
+        lying inside one trajectory (consecutive ``"step"`` of one ``"episode"``); None: none."""
         storage, steps = self.buffer.storage, self.seq_len
         n = len(storage)
         stored = storage[:n]
         rewarded = (stored.get(self.reward_key).reshape(n) > 0).nonzero().squeeze(-1)
         if n < steps or not rewarded.numel():
-            return stored[:0].reshape(0, steps)
+            return None
         draws = 4 * k  # a draw whose window crosses a trajectory's end is dropped
         start = (rewarded[torch.randint(rewarded.numel(), (draws,))]
                  - torch.randint(steps, (draws,))).clamp(0, n - steps)
@@ -103,7 +104,8 @@ class SequenceLoader:
         episode, step = stored.get(TRAJ_KEY)[index], stored.get("step")[index]
         inside = ((episode == episode[:, :1]).all(-1)
                   & (step == step[:, :1] + torch.arange(steps)).all(-1))
-        return storage[index[inside][:k].reshape(-1)].reshape(-1, steps)
+        index = index[inside][:k]
+        return stored[index.reshape(-1)].reshape(-1, steps) if index.shape[0] else None
 
     def __iter__(self):
         while True:
