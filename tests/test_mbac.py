@@ -134,6 +134,49 @@ def test_online_filter_gives_the_training_filters_posterior_while_acting(name):
     assert td2["filter_t"][0].item() == 0
 
 
+def test_online_filter_restarts_a_row_whose_fused_mean_diverges():
+    """A transition z' = 2 z with its std at the floor: the fusion trusts it and, open loop,
+    the filter's mean doubles each step (inf within ~130 of a 250-decision episode). The guard
+    restarts the row from the latest observation as at a reset, so every z stays in bounds."""
+    from mbac_dssm.modules.networks import Transition
+
+    wm = world_model((2,))
+    c = wm.config
+    unstable = Transition(c.d_z, c.action_dim, hidden=())
+    with torch.no_grad():
+        last = unstable.net[-1]
+        last.weight.zero_(), last.bias.zero_()
+        last.weight[:c.d_z, :c.d_z] = torch.eye(c.d_z)  # delta = z
+        last.bias[c.d_z:] = -30.0  # the std at its floor
+    wm.transition = unstable
+    env = acting_env(make_env("pendulum-state", seed=0, max_steps=250), wm)
+    actor = make_actor(4, env.action_spec)
+    policy = acting_policy(wm, actor, "observation", restart_above=1e9)
+    td = env.rollout(250, policy=policy)
+    z = td["z"]
+    assert torch.isfinite(z).all() and z.abs().max() <= 1e9
+    t_next = td["next", "filter_t"].reshape(-1)
+    restarts = int((t_next[1:] == 1).sum())
+    assert restarts >= 2 and policy[0].restarts == restarts
+    # what it replaces: without a restart z overflows, the actor's action is NaN and MuJoCo
+    # stops the episode
+    from dm_control.rl.control import PhysicsError
+
+    free = acting_policy(wm, actor, "observation", restart_above=float("inf"))
+    with pytest.raises(PhysicsError, match="BADCTRL"):
+        env.rollout(250, policy=free)
+    # restarted rows follow the reset's schedule: z at t = k - 1 after a restart is the
+    # training filter's on the k observations since it
+    restart = int((t_next[1:] == 1).nonzero()[0]) + 1
+    k = c.k_init
+    window = slice(restart, restart + k)
+    offline = wm.filter(td["observation"][window][None], td["action"][window][None],
+                        sample_latents=False).z_loc[0, -1]
+    torch.testing.assert_close(td["z"][restart + k - 1], offline, atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match="restart_above"):
+        acting_policy(wm, actor, "observation", restart_above=0.0)
+
+
 def _mbac_args(out, env_steps):
     return [sys.executable, str(ROOT / "recipes" / "train_mbac.py"), "--env",
             "pendulum-pixels", "--out", str(out), "--env-steps", str(env_steps),
@@ -182,6 +225,7 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
     assert summary["eval_episodes"] == 2 and rows[-1]["episodes"] == 2
     assert rows[-1]["return_standard"] == summary["eval_return"]
     assert {r["episodes"] for r in rows[:-1]} == {1}
+    assert all(isinstance(r["filter_restarts"], int) for r in rows)  # the guard's count
     from mbac_dssm.data import read_memmap_tree
     replay = read_memmap_tree(out / after["replay"]["folder"], after["replay"]["len"])
     assert len(replay) == after["counters"]["decisions"]

@@ -853,13 +853,16 @@ class MBACAgent:
         cfg = self.cfg
         episodes = episodes or cfg.eval_episodes
         self._start_workers("eval")
+        restarts = self.policy[0].restarts  # the online filter's (a diverging fused mean)
         short = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
                                 max_steps=cfg.traj_len)
         standard = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
                                    max_steps=self.eval_len)
         row = {"env_steps": self.env_steps, "updates": self.updates, "episodes": episodes,
                "return_train_len": short["mean"], "return_standard": standard["mean"],
-               "return_standard_std": standard["std"], "wall_s": self.counters["wall_s"]}
+               "return_standard_std": standard["std"],
+               "filter_restarts": self.policy[0].restarts - restarts,
+               "wall_s": self.counters["wall_s"]}
         if cfg.model_eval_episodes:
             mse = self.model_mse()
             row.update(model_mse30=mse["mse30"], model_mse30_naive=mse["mse30_naive"])

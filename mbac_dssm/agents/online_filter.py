@@ -19,7 +19,9 @@ Per step t after a reset (k = ``k_init``):
 * t = k - 1: z is exactly what training's filter gives: ``q_init(y_{1:k})`` then fusion steps;
 * t >= k: one fusion step ``q_meas(z_t | y_t) · q_trans(z_t | z_{t-1}, u_{t-1})``.
 
-Means are used throughout (no sampling while acting).
+Means are used throughout (no sampling while acting). A row whose fused mean is not finite or
+leaves ``±restart_above`` (a barely trained model can trust an unstable transition and follow
+it open loop) starts again as at a reset, from this step's observation; ``restarts`` counts them.
 """
 from __future__ import annotations
 
@@ -52,12 +54,22 @@ class OnlineFilter(TensorDictModuleBase):
     ``"filter_t"``, ``"filter_u_prev"``. out_keys: ``"z"`` (the posterior mean for the actor), ``("next", "filter_z")``,
     ``("next", "filter_y")``, ``("next", "filter_t")``. The action is recorded by
     :class:`RecordAction` after the actor.
+
+    ``restart_above``: a fused mean that is not finite or has a coordinate beyond it restarts
+    its row (as ``"is_init"`` would, from this step's observation). The latents are trained
+    against N(0, I) at t = 1 and a transition that fits the data, so 1e3 is far outside any
+    posterior; the guard only catches divergence. ``restarts`` counts the rows restarted.
     """
 
-    def __init__(self, world_model: MultiLevelDVBF, obs_key: str = "observation"):
+    def __init__(self, world_model: MultiLevelDVBF, obs_key: str = "observation",
+                 restart_above: float = 1e3):
         super().__init__()
+        if not restart_above > 0:
+            raise ValueError(f"restart_above must be positive, got {restart_above}")
         self.world_model = world_model
         self.obs_key = obs_key
+        self.restart_above = float(restart_above)
+        self.restarts = 0
         self.in_keys = [obs_key, "is_init", *STATE_KEYS]
         self.out_keys = ["z", ("next", "filter_z"), ("next", "filter_y"), ("next", "filter_t")]
 
@@ -77,10 +89,17 @@ class OnlineFilter(TensorDictModuleBase):
         x = flat.get(self.obs_key)
         init = flat.get("is_init").reshape(-1)
         t = torch.where(init, 0, flat.get("filter_t").reshape(-1))
-        y_hist = torch.where(init[:, None, None], 0.0, flat.get("filter_y"))
-        u_hist = flat.get("filter_u")
         z_prev = flat.get("filter_z")
         y = wm.encode(x).loc  # mean of q(y | x_t)
+        z_fused = None
+        if (t >= k).any():
+            z_fused = wm.fuse(y, z_prev, flat.get("filter_u_prev")).loc
+            diverged = (t >= k) & ~(z_fused.abs() <= self.restart_above).all(-1)  # NaN too
+            if diverged.any():  # start those rows again, as at a reset
+                self.restarts += int(diverged.sum())
+                t, init = torch.where(diverged, 0, t), init | diverged
+        y_hist = torch.where(init[:, None, None], 0.0, flat.get("filter_y"))
+        u_hist = flat.get("filter_u")
         rows = torch.arange(y.shape[0], device=y.device)
         slot = t.clamp(max=k - 1)
         y_hist = y_hist.clone()
@@ -94,7 +113,6 @@ class OnlineFilter(TensorDictModuleBase):
             z_k = wm.filter_y(y_hist, u_hist, sample_latents=False).z_loc[:, -1]
             z = torch.where((t == k - 1)[:, None], z_k, z)
         if (t >= k).any():
-            z_fused = wm.fuse(y, z_prev, flat.get("filter_u_prev")).loc
             z = torch.where((t >= k)[:, None], z_fused, z)
         flat.set("z", z)
         flat.set(("next", "filter_z"), z)
@@ -139,8 +157,9 @@ def acting_env(env: EnvBase, world_model: MultiLevelDVBF) -> TransformedEnv:
 
 
 def acting_policy(world_model: MultiLevelDVBF, actor: TensorDictModule, obs_key: str,
-                  *exploration: nn.Module) -> TensorDictSequential:
+                  *exploration: nn.Module, restart_above: float = 1e3) -> TensorDictSequential:
     """Filter, act, explore (the ``exploration`` modules in order, e.g. TorchRL's
-    ``AdditiveGaussianModule`` and ``EGreedyModule``), record the action."""
-    return TensorDictSequential(OnlineFilter(world_model, obs_key), actor, *exploration,
-                                RecordAction(world_model.config.k_init))
+    ``AdditiveGaussianModule`` and ``EGreedyModule``), record the action. ``restart_above``:
+    :class:`OnlineFilter`'s bound on the fused mean."""
+    return TensorDictSequential(OnlineFilter(world_model, obs_key, restart_above), actor,
+                                *exploration, RecordAction(world_model.config.k_init))
