@@ -225,7 +225,8 @@ def test_full_mbac_loop_warms_up_updates_collects_evaluates_and_resumes_after_a_
     assert summary["eval_episodes"] == 2 and rows[-1]["episodes"] == 2
     assert rows[-1]["return_standard"] == summary["eval_return"]
     assert {r["episodes"] for r in rows[:-1]} == {1}
-    assert all(isinstance(r["filter_restarts"], int) for r in rows)  # the guard's count
+    for key in ("filter_restarts", "collect_filter_restarts"):  # the guard's counts
+        assert all(isinstance(r[key], int) and r[key] >= 0 for r in rows), key
     from mbac_dssm.data import read_memmap_tree
     replay = read_memmap_tree(out / after["replay"]["folder"], after["replay"]["len"])
     assert len(replay) == after["counters"]["decisions"]

@@ -504,6 +504,7 @@ class MBACAgent:
         self.explore_policy = acting_policy(self.world_model, self.agent.actor, self.obs_key,
                                             *noise)
         self.policy = acting_policy(self.world_model, self.agent.actor, self.obs_key)
+        self._collect_restarts_seen = 0  # the exploring filter's restarts an eval row has told
         self.eval_env = acting_env(self._on_model_device(
             self._make_env(cfg.seed + 1000, self.eval_len)), self.world_model)
         self._eval_batch_env = self._eval_batch() if cfg.collect_workers == 1 else None
@@ -854,6 +855,8 @@ class MBACAgent:
         episodes = episodes or cfg.eval_episodes
         self._start_workers("eval")
         restarts = self.policy[0].restarts  # the online filter's (a diverging fused mean)
+        collect_restarts = self.explore_policy[0].restarts - self._collect_restarts_seen
+        self._collect_restarts_seen += collect_restarts
         short = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
                                 max_steps=cfg.traj_len)
         standard = evaluate_policy(self.eval_envs, self.policy, episodes=episodes,
@@ -862,6 +865,7 @@ class MBACAgent:
                "return_train_len": short["mean"], "return_standard": standard["mean"],
                "return_standard_std": standard["std"],
                "filter_restarts": self.policy[0].restarts - restarts,
+               "collect_filter_restarts": collect_restarts,
                "wall_s": self.counters["wall_s"]}
         if cfg.model_eval_episodes:
             mse = self.model_mse()
